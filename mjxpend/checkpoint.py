@@ -1,0 +1,161 @@
+"""Orbax checkpoints of the full ``TrainState`` plus the config as validated JSON.
+
+Arrays go through orbax (no pickle); the config is JSON checked field by field against
+``TrainConfig`` on load. Orbax writes each step to a temporary directory and renames it
+when complete, so a crash mid-save leaves the previous checkpoints intact.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
+
+SUBDIR = "checkpoints"
+log = logging.getLogger(__name__)
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint directory that cannot be used, with the reason."""
+
+
+def _name(path: tuple) -> str:
+    return re.sub(r"[^0-9A-Za-z_]+", "_", jax.tree_util.keystr(path)).strip("_")
+
+
+def flatten_state(tree: Any) -> dict[str, np.ndarray]:
+    """Named non-empty arrays of a pytree; PRNG keys become their raw key data."""
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        if leaf.size == 0:  # orbax cannot store empty arrays; the template recreates them
+            continue
+        out[_name(path)] = np.asarray(leaf)
+    return out
+
+
+def unflatten_state(flat: dict[str, Any], template: Any) -> Any:
+    """Rebuild a pytree shaped like ``template`` from ``flatten_state`` output."""
+    paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+    leaves = []
+    for path, like in paths:
+        name = _name(path)
+        if like.size == 0:
+            leaves.append(jax.numpy.zeros(like.shape, like.dtype))
+            continue
+        if name not in flat:
+            raise CheckpointError(f"checkpoint lacks array {name!r}")
+        value = np.asarray(flat[name])
+        if jax.dtypes.issubdtype(like.dtype, jax.dtypes.prng_key):
+            leaves.append(jax.random.wrap_key_data(jax.numpy.asarray(value)))
+            continue
+        if value.shape != like.shape or value.dtype != like.dtype:
+            raise CheckpointError(
+                f"checkpoint array {name!r} is {value.dtype}{list(value.shape)}, "
+                f"expected {like.dtype}{list(like.shape)}"
+            )
+        leaves.append(jax.numpy.asarray(value))
+    return jax.tree_util.tree_unflatten(treedef, [x for x in leaves])
+
+
+def manager(ckpt_dir: str | Path, keep: int = 3) -> ocp.CheckpointManager:
+    """Synchronous orbax manager for ``ckpt_dir/checkpoints``."""
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=keep, create=True, enable_async_checkpointing=False
+    )
+    return ocp.CheckpointManager(Path(ckpt_dir).resolve() / SUBDIR, options=options)
+
+
+def save(mngr: ocp.CheckpointManager, step: int, state: Any, config: TrainConfig) -> None:
+    """Save ``state`` and ``config`` as checkpoint ``step`` and wait until it is final."""
+    args = ocp.args.Composite(
+        state=ocp.args.StandardSave(flatten_state(state)),
+        config=ocp.args.JsonSave(config_to_dict(config)),
+    )
+    mngr.save(step, args=args, force=True)
+    mngr.wait_until_finished()
+
+
+def _restore_one(mngr: ocp.CheckpointManager, step: int) -> tuple[TrainConfig, dict]:
+    try:
+        cfg = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+        config_json = cfg["config"]
+    except Exception as err:  # orbax raises many types for damaged files
+        raise CheckpointError(f"checkpoint step {step} is corrupt or truncated ({err})") from None
+    if not isinstance(config_json, dict):
+        raise CheckpointError(f"checkpoint step {step} has no config")
+    try:
+        config = config_from_dict(config_json)
+    except ConfigError as err:
+        raise CheckpointError(
+            f"checkpoint step {step} was written by an incompatible config: {err}"
+        ) from None
+    try:
+        restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+        flat = {k: np.asarray(v) for k, v in restored["state"].items()}
+    except Exception as err:
+        raise CheckpointError(f"checkpoint step {step} is corrupt or truncated ({err})") from None
+    return config, flat
+
+
+def describe_dir(ckpt_dir: str | Path) -> Path:
+    """Check that ``ckpt_dir`` exists and holds checkpoints; return its checkpoints path."""
+    path = Path(ckpt_dir)
+    if not path.exists():
+        raise CheckpointError(f"no such directory: {path}")
+    if not path.is_dir():
+        raise CheckpointError(f"not a directory: {path}")
+    sub = path / SUBDIR
+    if not sub.is_dir() or not any(p.name.isdigit() for p in sub.iterdir()):
+        raise CheckpointError(f"no checkpoint in {path}")
+    return sub
+
+
+def load(
+    ckpt_dir: str | Path, step: int | None = None, fallback: bool = False
+) -> tuple[TrainConfig, dict[str, np.ndarray], int, list[str]]:
+    """Restore (config, flat arrays, step, warnings) from the newest good checkpoint.
+
+    With ``step`` that exact step is loaded. With ``fallback`` a damaged newest
+    checkpoint is skipped in favour of the next older one, and a warning says so.
+    """
+    describe_dir(ckpt_dir)
+    mngr = manager(ckpt_dir)
+    steps = sorted(mngr.all_steps(), reverse=True)
+    if not steps:
+        raise CheckpointError(f"no complete checkpoint in {ckpt_dir}")
+    if step is not None:
+        if step not in steps:
+            raise CheckpointError(
+                f"no checkpoint step {step} in {ckpt_dir}; available: {sorted(steps)}"
+            )
+        steps = [step]
+    warnings: list[str] = []
+    last_error: CheckpointError | None = None
+    for s in steps:
+        try:
+            config, flat = _restore_one(mngr, s)
+            return config, flat, s, warnings
+        except CheckpointError as err:
+            last_error = err
+            if not fallback:
+                raise
+            warnings.append(f"{err}; falling back to an older checkpoint")
+    assert last_error is not None
+    raise CheckpointError(f"no loadable checkpoint in {ckpt_dir}: {last_error}")
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON via a temporary file and rename, so readers never see half a file."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)

@@ -1,0 +1,100 @@
+"""Command lines generated from the config dataclasses (no second copy of defaults)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import typing
+from typing import Any, NoReturn
+
+from mjxpend.config import ConfigError, TrainConfig
+
+EXIT_USAGE = 2
+
+
+class Parser(argparse.ArgumentParser):
+    """ArgumentParser whose errors are one line and exit with code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        """Print a one-line usage error and exit 2."""
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def fail(message: str, code: int = EXIT_USAGE) -> NoReturn:
+    """Print ``error: message`` to stderr and exit without a traceback."""
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def flag(name: str) -> str:
+    """Field name as users type it: ``num_envs`` -> ``--num-envs``."""
+    return "--" + name.replace("_", "-")
+
+
+def _parse_tuple(item: type, name: str):
+    def parse(text: str) -> tuple:
+        try:
+            return tuple(item(v) for v in text.split(",") if v.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{flag(name)} expects comma-separated {item.__name__}s, got {text!r}"
+            ) from None
+
+    return parse
+
+
+def _optional_float(text: str) -> float | None:
+    if text.lower() in ("none", "paper", "default"):
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+def _add_fields(parser: argparse.ArgumentParser, cls: type, skip: frozenset[str]) -> None:
+    hints = typing.get_type_hints(cls)
+    for field in dataclasses.fields(cls):
+        if field.name in skip:
+            continue
+        hint = hints[field.name]
+        if dataclasses.is_dataclass(hint):
+            _add_fields(parser, hint, skip)
+            continue
+        default = field.default if field.default is not dataclasses.MISSING else None
+        text = field.metadata.get("help", "")
+        kw: dict[str, Any] = {"dest": field.name, "default": argparse.SUPPRESS}
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        kw["help"] = f"{text} (default: {shown})".strip()
+        if hint is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(hint) is tuple:
+            kw["type"] = _parse_tuple(typing.get_args(hint)[0], field.name)
+            kw["metavar"] = "A,B,C,D"
+        elif typing.get_origin(hint) in (typing.Union, __import__("types").UnionType):
+            kw["type"] = _optional_float
+        else:
+            kw["type"] = hint
+        parser.add_argument(flag(field.name), **kw)
+
+
+def build_parser(prog: str, description: str, skip: frozenset[str] = frozenset()) -> Parser:
+    """Parser with one flag per ``TrainConfig`` (and nested ``EnvConfig``) field."""
+    parser = Parser(prog=prog, description=description)
+    _add_fields(parser, TrainConfig, skip)
+    return parser
+
+
+def config_from_args(ns: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
+    """Overlay parsed flags on ``base`` (default config); unknown robots etc. -> ConfigError."""
+    base = TrainConfig() if base is None else base
+    given = vars(ns)
+    env_names = {f.name for f in dataclasses.fields(type(base.env))}
+    env_kw = {k: v for k, v in given.items() if k in env_names}
+    top_kw = {k: v for k, v in given.items() if k not in env_names and hasattr(base, k)}
+    try:
+        env = dataclasses.replace(base.env, **env_kw)
+        return dataclasses.replace(base, env=env, **top_kw)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None

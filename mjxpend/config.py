@@ -1,0 +1,228 @@
+"""Training configuration: one frozen dataclass, the single home of every default.
+
+The command line of ``train.py`` is generated from these fields (see ``cli.py``);
+checkpoints store the config as JSON and ``config_from_dict`` validates it back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from typing import Any
+
+from mjxpend.env import EnvConfig
+from mjxpend.robot import ROBOTS
+
+# Paper section 4 (Table 2 and 4.2): minimum exploration and learning rates per robot.
+PAPER_EPS_MIN: dict[str, float] = {"model1": 0.1, "model2": 0.01}
+PAPER_ALPHA_MIN: dict[str, float] = {"model1": 0.1, "model2": 0.3}
+SCHEDULES: tuple[str, ...] = ("linear", "exponential", "cosine")
+MAX_NUM_ENVS = 65_536
+MAX_TABLE_BYTES = 4 * 2**30
+# Fields a resumed run may change: the budget and where/how it is saved.
+RESUMABLE_FIELDS: frozenset[str] = frozenset(
+    {"total_steps", "stop_when_solved", "ckpt_dir", "keep_checkpoints", "resume", "ckpt_every"}
+)
+
+
+class ConfigError(ValueError):
+    """A configuration value a user supplied is out of its valid range."""
+
+
+def _help(text: str, **kw: Any) -> Any:
+    return dataclasses.field(metadata={"help": text}, **kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a training run; the CLI is generated from these fields."""
+
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    num_envs: int = _help("environments stepped in parallel", default=256)
+    seed: int = _help("PRNG seed", default=0)
+    total_steps: int = _help(
+        "budget in env transitions, cumulative across --resume (rounded up to whole chunks)",
+        default=3_000_000,
+    )
+    chunk_iters: int = _help("batched steps per jitted chunk (progress period)", default=50)
+    ckpt_every: int = _help("save a checkpoint every this many chunks", default=20)
+    eps_min: float | None = _help(
+        "final epsilon (default: the paper's value for the robot)", default=None
+    )
+    alpha_min: float | None = _help(
+        "final alpha (default: the paper's value for the robot)", default=None
+    )
+    gamma: float = _help("discount factor", default=0.99)
+    eps_decay_steps: int = _help(
+        "transitions over which epsilon decays 1 -> eps-min", default=200_000
+    )
+    alpha_decay_steps: int = _help(
+        "transitions over which alpha decays 1 -> alpha-min", default=400_000
+    )
+    schedule: str = _help(f"decay shape: {', '.join(SCHEDULES)}", default="exponential")
+    q_init: float = _help("initial value of every Q-table entry", default=0.0)
+    bins: tuple[int, ...] = _help("bins per observation dimension x,v,c,w", default=(6, 4, 10, 10))
+    obs_range: tuple[float, ...] = _help(
+        "half-width of the binned range per dimension, SI units (m, m/s, rad, rad/s)",
+        default=(0.03, 0.1, 0.035, 0.35),
+    )
+    solved_window: int = _help("episodes in the solved criterion's window", default=50)
+    solved_return: float = _help("mean return over the window that counts as solved", default=400.0)
+    stop_when_solved: bool = _help("stop training once the criterion holds", default=True)
+    ckpt_dir: str = _help("checkpoint directory", default="ckpt/")
+    keep_checkpoints: int = _help("checkpoints kept on disk", default=3)
+    resume: bool = _help("continue from the newest good checkpoint in --ckpt-dir", default=False)
+
+    @property
+    def robot(self) -> str:
+        """Robot name (from the env config)."""
+        return self.env.robot
+
+    @property
+    def eps_final(self) -> float:
+        """Minimum epsilon after resolving the per-robot paper default."""
+        return PAPER_EPS_MIN[self.robot] if self.eps_min is None else self.eps_min
+
+    @property
+    def alpha_final(self) -> float:
+        """Minimum alpha after resolving the per-robot paper default."""
+        return PAPER_ALPHA_MIN[self.robot] if self.alpha_min is None else self.alpha_min
+
+    @property
+    def n_states(self) -> int:
+        """Number of rows of the Q-table."""
+        return math.prod(self.bins)
+
+    @property
+    def table_bytes(self) -> int:
+        """Memory of the Q-table plus its visit counts."""
+        return self.n_states * 2 * (4 + 4)
+
+    @property
+    def num_chunks(self) -> int:
+        """Chunks needed to cover ``total_steps`` transitions."""
+        return max(1, math.ceil(self.total_steps / (self.num_envs * self.chunk_iters)))
+
+
+def validate(config: TrainConfig) -> TrainConfig:
+    """Raise ``ConfigError`` naming the first out-of-range value; return the config."""
+    e = config.env
+    checks: list[tuple[bool, str]] = [
+        (e.robot in ROBOTS, f"unknown robot {e.robot!r}; valid robots: {', '.join(ROBOTS)}"),
+        (
+            0 < config.num_envs <= MAX_NUM_ENVS,
+            f"--num-envs must be in 1..{MAX_NUM_ENVS}, got {config.num_envs}",
+        ),
+        (config.total_steps > 0, f"--total-steps must be positive, got {config.total_steps}"),
+        (config.chunk_iters > 0, f"--chunk-iters must be positive, got {config.chunk_iters}"),
+        (config.ckpt_every > 0, f"--ckpt-every must be positive, got {config.ckpt_every}"),
+        (config.keep_checkpoints > 0, "--keep-checkpoints must be positive"),
+        (0.0 <= config.gamma < 1.0, f"--gamma must be in [0, 1), got {config.gamma}"),
+        (config.eps_decay_steps > 0, "--eps-decay-steps must be positive"),
+        (config.alpha_decay_steps > 0, "--alpha-decay-steps must be positive"),
+        (config.schedule in SCHEDULES, f"--schedule must be one of {', '.join(SCHEDULES)}"),
+        (len(config.bins) == 4, f"--bins needs 4 values (x,v,c,w), got {len(config.bins)}"),
+        (all(b > 0 for b in config.bins), f"--bins must all be positive, got {config.bins}"),
+        (len(config.obs_range) == 4, "--obs-range needs 4 values (x,v,c,w)"),
+        (all(r > 0 for r in config.obs_range), "--obs-range values must be positive"),
+        (config.solved_window > 0, "--solved-window must be positive"),
+        (e.substeps > 0, f"--substeps must be positive, got {e.substeps}"),
+        (e.delta_mm > 0, f"--delta-mm must be positive, got {e.delta_mm}"),
+        (e.max_steps > 0, f"--max-steps must be positive, got {e.max_steps}"),
+        (e.init_angle_deg >= 0 and e.init_rate_deg >= 0, "start ranges must be >= 0"),
+        (e.angle_limit_deg > 0 and e.x_limit_cm > 0, "limits must be positive"),
+    ]
+    for name in ("eps_min", "alpha_min"):
+        v = getattr(config, name)
+        flag = "--" + name.replace("_", "-")
+        checks.append((v is None or 0.0 <= v <= 1.0, f"{flag} must be in [0, 1], got {v}"))
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+    if config.table_bytes > MAX_TABLE_BYTES:
+        raise ConfigError(
+            f"--bins {','.join(map(str, config.bins))} gives {config.n_states:,} states: the "
+            f"Q-table and counts would take {config.table_bytes / 2**30:.1f} GiB "
+            f"(limit {MAX_TABLE_BYTES / 2**30:.0f} GiB)"
+        )
+    return config
+
+
+def config_to_dict(config: TrainConfig) -> dict[str, Any]:
+    """JSON-ready dict of a config (tuples become lists)."""
+    return dataclasses.asdict(config)
+
+
+def _coerce(value: Any, hint: Any, name: str) -> Any:
+    """Check a JSON value against a field type; reject anything ill-typed."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        return _coerce(value, next(a for a in args if a is not type(None)), name)
+    if origin is tuple:
+        (item, _) = typing.get_args(hint)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"config field {name!r} must be a list, got {value!r}")
+        return tuple(_coerce(v, item, name) for v in value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config field {name!r} must be a bool, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config field {name!r} must be an int, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"config field {name!r} must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config field {name!r} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"config field {name!r} has unsupported type {hint!r}")
+
+
+def _from_dict(cls: type, data: Any, prefix: str = "") -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"config section {prefix or 'root'!r} must be an object")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown config field(s): {', '.join(prefix + u for u in unknown)}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = _from_dict(hint, value, prefix=f"{name}.")
+        else:
+            kwargs[name] = _coerce(value, hint, prefix + name)
+    return cls(**kwargs)
+
+
+def config_from_dict(data: Any) -> TrainConfig:
+    """Rebuild and validate a config from its JSON form; unknown/ill-typed fields fail."""
+    try:
+        return validate(_from_dict(TrainConfig, data))
+    except (TypeError, ValueError) as err:
+        raise ConfigError(str(err)) from None
+
+
+def config_diff(
+    a: TrainConfig, b: TrainConfig, ignore: frozenset[str] = RESUMABLE_FIELDS
+) -> list[str]:
+    """Dotted names of fields that differ between two configs (``ignore`` skipped)."""
+    da, db = config_to_dict(a), config_to_dict(b)
+    out = []
+    for key in da:
+        if key in ignore:
+            continue
+        if isinstance(da[key], dict):
+            out += [f"{key}.{k}" for k in da[key] if da[key][k] != db[key][k]]
+        elif da[key] != db[key]:
+            out.append(key)
+    return out

@@ -1,0 +1,272 @@
+"""Pure-functional MJX environment: an inverted pendulum on a quadruped's back.
+
+Observation ``(x, v, c, w)`` (paper eq. 2): body displacement from the settled start
+[m], body velocity [m/s], absolute pole tilt from vertical [rad], pole angular
+velocity [rad/s].
+
+Action: ``0`` moves the body backward, ``1`` forward, by ``delta`` metres per control
+step (paper eq. 1). The body-shift controller turns the displacement into 12 joint
+targets by leg IK with the feet planted, rate-limited to the robot's joint speed cap.
+
+Reward: 1 while ``|x| < x_limit`` and ``|c| < angle_limit`` (paper eq. 3), 0 on the
+terminating step.
+
+Termination: ``terminated`` when ``|c| >= 4.1 deg`` or ``|x| >= 4.2 cm`` or the physics
+produced a non-finite state; ``truncated`` when the episode reaches ``max_steps``
+(500) without terminating. The two flags are never both set. After either, the env
+auto-resets to a freshly drawn random start; ``final_obs`` keeps the observation
+before the reset for learning.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from mjxpend import controller
+from mjxpend.robot import ROBOTS, RobotGeometry, UnknownRobotError, load_model, read_geometry
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Task definition: robot, control period, action size, start distribution, limits."""
+
+    robot: str = "model2"
+    substeps: int = 4  # physics steps (5 ms each) per control step
+    delta_mm: float = 2.0  # body position increment per control step
+    init_angle_deg: float = 1.0  # start tilt drawn from U(-a, a)
+    init_rate_deg: float = 2.0  # start pole rate drawn from U(-r, r) deg/s
+    angle_limit_deg: float = 4.1
+    x_limit_cm: float = 4.2
+    max_steps: int = 500
+    settle_s: float = 1.5  # native settling before the start pose is taken
+
+    def __post_init__(self) -> None:
+        if self.robot not in ROBOTS:
+            raise UnknownRobotError(
+                f"unknown robot {self.robot!r}; valid robots: {', '.join(ROBOTS)}"
+            )
+
+
+@struct.dataclass
+class EnvParams:
+    """Everything ``reset``/``step`` read; array fields may be vmapped (perturbations)."""
+
+    model: mjx.Model
+    init_qpos: jax.Array  # (nq,) settled standing pose, pole upright
+    init_qvel: jax.Array  # (nv,)
+    q_stand: jax.Array  # (12,) joint targets of the settled pose
+    foot_rel: jax.Array  # (4, 3) nominal foot position relative to each hip
+    x0: jax.Array  # () settled body x, the origin of the observation
+    delta: jax.Array  # () body increment per control step [m]
+    max_joint_speed: jax.Array  # () [rad/s]
+    angle_limit: jax.Array  # () [rad]
+    x_limit: jax.Array  # () [m]
+    init_angle: jax.Array  # () [rad]
+    init_rate: jax.Array  # () [rad/s]
+    upper_len: jax.Array  # ()
+    lower_len: jax.Array  # ()
+    substeps: int = struct.field(pytree_node=False, default=4)
+    max_steps: int = struct.field(pytree_node=False, default=500)
+    leg_ctrl: tuple[int, ...] = struct.field(pytree_node=False, default=())
+    root_qpos: int = struct.field(pytree_node=False, default=0)
+    root_dof: int = struct.field(pytree_node=False, default=0)
+    pole_qpos: int = struct.field(pytree_node=False, default=0)
+    pole_dof: int = struct.field(pytree_node=False, default=0)
+
+    @property
+    def control_dt(self) -> jax.Array:
+        """Seconds per control step."""
+        return self.model.opt.timestep * self.substeps
+
+
+@struct.dataclass
+class State:
+    """One environment's state; change it only with ``.replace``."""
+
+    data: mjx.Data
+    obs: jax.Array  # (4,) observation after auto-reset
+    final_obs: jax.Array  # (4,) observation before auto-reset (== obs if no reset)
+    q_cmd: jax.Array  # (12,) joint targets last sent
+    b_cmd: jax.Array  # () body displacement last sent [m]
+    reward: jax.Array  # ()
+    terminated: jax.Array  # () bool
+    truncated: jax.Array  # () bool
+    physics_fault: jax.Array  # () bool, non-finite physics this step
+    t: jax.Array  # () int32 steps taken in the current episode
+    episode_length: jax.Array  # () int32 length of the episode that just ended, else 0
+    key: jax.Array  # PRNG key for the next auto-reset
+
+
+def settle(mj_model: mujoco.MjModel, geom: RobotGeometry, seconds: float) -> mujoco.MjData:
+    """Stand the robot on its IK pose with the pole held upright until it stops sagging."""
+    data = mujoco.MjData(mj_model)
+    q = np.asarray(controller.stand_targets(geom))  # (12,)
+    data.qpos[geom.qpos_adr] = q
+    data.qpos[geom.root_qpos_adr + 2] = geom.standing_height
+    data.ctrl[geom.actuator_ids] = q
+    for _ in range(round(seconds / mj_model.opt.timestep)):
+        # Hold the pole so the settled pose is the upright start the task begins from.
+        data.qpos[geom.pole_qpos_adr] = 0.0
+        data.qvel[geom.pole_dof_adr] = 0.0
+        mujoco.mj_step(mj_model, data)
+    data.qpos[geom.pole_qpos_adr] = 0.0
+    data.qvel[:] = 0.0
+    return data
+
+
+def make_params(config: EnvConfig, mj_model: mujoco.MjModel | None = None) -> EnvParams:
+    """Compile the robot, settle it natively and pack everything ``step`` reads."""
+    mj_model = load_model(config.robot) if mj_model is None else mj_model
+    geom = read_geometry(mj_model)
+    settled = settle(mj_model, geom, config.settle_s)
+    f32 = lambda v: jnp.asarray(v, dtype=jnp.float32)  # noqa: E731
+    return EnvParams(
+        model=mjx.put_model(mj_model),
+        init_qpos=f32(settled.qpos),
+        init_qvel=f32(settled.qvel),
+        q_stand=f32(controller.stand_targets(geom)),
+        foot_rel=f32(controller.nominal_feet(geom)),
+        x0=f32(settled.qpos[geom.root_qpos_adr]),
+        delta=f32(config.delta_mm * 1e-3),
+        max_joint_speed=f32(geom.max_joint_speed),
+        angle_limit=f32(np.deg2rad(config.angle_limit_deg)),
+        x_limit=f32(config.x_limit_cm * 1e-2),
+        init_angle=f32(np.deg2rad(config.init_angle_deg)),
+        init_rate=f32(np.deg2rad(config.init_rate_deg)),
+        upper_len=f32(geom.upper_len),
+        lower_len=f32(geom.lower_len),
+        substeps=config.substeps,
+        max_steps=config.max_steps,
+        leg_ctrl=tuple(int(i) for i in geom.actuator_ids),
+        root_qpos=geom.root_qpos_adr,
+        root_dof=geom.root_dof_adr,
+        pole_qpos=geom.pole_qpos_adr,
+        pole_dof=geom.pole_dof_adr,
+    )
+
+
+def _torso_pitch(quat: jax.Array) -> jax.Array:
+    """Pitch (rotation about world y) of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
+    # Tilt of the body z-axis in the world x-z plane.
+    zx = 2 * (x * z + w * y)
+    zz = 1 - 2 * (x * x + y * y)
+    return jnp.arctan2(zx, zz)
+
+
+def observe(data: mjx.Data, params: EnvParams) -> jax.Array:
+    """Observation (x, v, c, w) from the physics state."""
+    qpos, qvel = data.qpos, data.qvel
+    quat = qpos[params.root_qpos + 3 : params.root_qpos + 7]
+    c = _torso_pitch(quat) + qpos[params.pole_qpos]
+    # The free joint's angular velocity is in the body frame; its y component is pitch rate.
+    w = qvel[params.root_dof + 4] + qvel[params.pole_dof]
+    x = qpos[params.root_qpos] - params.x0
+    v = qvel[params.root_dof]
+    return jnp.stack([x, v, c, w])  # (4,)
+
+
+def _start_data(key: jax.Array, params: EnvParams) -> mjx.Data:
+    """Physics state of a fresh episode: settled robot, pole at a random tilt and rate."""
+    k_angle, k_rate = jax.random.split(key)
+    angle = jax.random.uniform(k_angle, (), minval=-params.init_angle, maxval=params.init_angle)
+    rate = jax.random.uniform(k_rate, (), minval=-params.init_rate, maxval=params.init_rate)
+    quat = params.init_qpos[params.root_qpos + 3 : params.root_qpos + 7]
+    hinge = angle - _torso_pitch(quat)  # absolute tilt = torso pitch + hinge angle
+    qpos = params.init_qpos.at[params.pole_qpos].set(hinge)
+    qvel = params.init_qvel.at[params.pole_dof].set(rate)
+    ctrl = jnp.zeros(params.model.nu).at[jnp.array(params.leg_ctrl)].set(params.q_stand)
+    data = mjx.make_data(params.model)
+    return data.replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
+
+
+def reset(key: jax.Array, params: EnvParams) -> State:
+    """Start an episode from a freshly drawn random start."""
+    k_start, k_next = jax.random.split(key)
+    data = _start_data(k_start, params)
+    obs = observe(data, params)
+    false = jnp.array(False)
+    return State(
+        data=data,
+        obs=obs,
+        final_obs=obs,
+        q_cmd=params.q_stand,
+        b_cmd=jnp.zeros(()),
+        reward=jnp.zeros(()),
+        terminated=false,
+        truncated=false,
+        physics_fault=false,
+        t=jnp.zeros((), jnp.int32),
+        episode_length=jnp.zeros((), jnp.int32),
+        key=k_next,
+    )
+
+
+def episode_end(
+    obs: jax.Array, fault: jax.Array, t: jax.Array, params: EnvParams
+) -> tuple[jax.Array, jax.Array]:
+    """(terminated, truncated) after step ``t``; truncation only if not terminated."""
+    out = (jnp.abs(obs[2]) >= params.angle_limit) | (jnp.abs(obs[0]) >= params.x_limit)
+    terminated = out | fault
+    truncated = (t >= params.max_steps) & ~terminated
+    return terminated, truncated
+
+
+def physics_step(state: State, action: jax.Array, params: EnvParams) -> State:
+    """Apply one control step without auto-reset (``obs`` is the true next observation)."""
+    q_new, b_new = controller.command(state.q_cmd, state.b_cmd, action, params)
+    ctrl_idx = jnp.array(params.leg_ctrl)
+
+    def substep(data: mjx.Data, frac: jax.Array) -> tuple[mjx.Data, None]:
+        # Interpolate the targets across the control step so joints never jump.
+        q = state.q_cmd + frac * (q_new - state.q_cmd)  # (12,)
+        data = data.replace(ctrl=data.ctrl.at[ctrl_idx].set(q))
+        return mjx.step(params.model, data), None
+
+    fracs = jnp.arange(1, params.substeps + 1) / params.substeps  # (substeps,)
+    data, _ = jax.lax.scan(substep, state.data, fracs)
+    obs = observe(data, params)
+    fault = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
+    t = state.t + 1
+    terminated, truncated = episode_end(obs, fault, t, params)
+    return state.replace(
+        data=data,
+        obs=jnp.where(fault, jnp.zeros_like(obs), obs),
+        final_obs=jnp.where(fault, jnp.zeros_like(obs), obs),
+        q_cmd=q_new,
+        b_cmd=b_new,
+        reward=jnp.where(terminated, jnp.float32(0.0), jnp.float32(1.0)),
+        terminated=terminated,
+        truncated=truncated,
+        physics_fault=fault,
+        t=t,
+        episode_length=jnp.where(terminated | truncated, t, 0),
+    )
+
+
+def step(state: State, action: jax.Array, params: EnvParams) -> State:
+    """One control step with auto-reset to a fresh random start when the episode ends."""
+    nxt = physics_step(state, action, params)
+    done = nxt.terminated | nxt.truncated
+    k_reset, k_keep = jax.random.split(state.key)
+    fresh = reset(k_reset, params)
+    key = k_keep
+
+    def pick(a: jax.Array, b: jax.Array) -> jax.Array:
+        return jnp.where(done, a, b)
+
+    return nxt.replace(
+        data=jax.tree.map(pick, fresh.data, nxt.data),
+        obs=pick(fresh.obs, nxt.obs),
+        q_cmd=pick(fresh.q_cmd, nxt.q_cmd),
+        b_cmd=pick(fresh.b_cmd, nxt.b_cmd),
+        t=pick(fresh.t, nxt.t),
+        key=key,
+    )

@@ -1,0 +1,42 @@
+"""Append-only ``metrics.jsonl``: one JSON object per chunk, crash-safe to read."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+
+def append(path: Path, record: dict[str, Any]) -> None:
+    """Append one record as a single ``write`` of a full line, then fsync."""
+    line = (json.dumps(record, separators=(",", ":")) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def read(path: Path) -> list[dict[str, Any]]:
+    """All complete records; a torn last line (crash mid-write) is skipped."""
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_bytes().split(b"\n"):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def truncate_after(path: Path, iteration: int) -> None:
+    """Keep only records up to ``iteration`` (used on resume), rewriting atomically."""
+    kept = [r for r in read(path) if r.get("iteration", 0) <= iteration]
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(json.dumps(r, separators=(",", ":")) + "\n" for r in kept))
+    tmp.replace(path)

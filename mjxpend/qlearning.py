@@ -1,0 +1,105 @@
+"""Tabular Q-learning pieces: discretiser, epsilon-greedy, batched TD scatter update.
+
+Each function is single-purpose and pure so it can be tested alone; the trainer
+composes them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+
+def discretize(obs: jax.Array, bins: tuple[int, ...], ranges: jax.Array) -> jax.Array:
+    """Flat state index (int32) of one observation (D,); values past +-range clip to edges.
+
+    Dimension ``d`` is split into ``bins[d]`` equal cells over ``[-ranges[d], ranges[d]]``;
+    the outermost cells also hold everything beyond the range.
+    """
+    n = jnp.asarray(bins)  # (D,)
+    frac = (obs + ranges) / (2 * ranges)  # (D,)
+    # NaN maps to cell 0 rather than an out-of-range index; NaN states never learn anyway.
+    frac = jnp.where(jnp.isfinite(frac), frac, 0.0)
+    cell = jnp.clip(jnp.floor(frac * n), 0, n - 1).astype(jnp.int32)  # (D,)
+    return jnp.ravel_multi_index(tuple(cell), bins, mode="clip").astype(jnp.int32)
+
+
+def select_action(key: jax.Array, q_row: jax.Array, epsilon: jax.Array) -> jax.Array:
+    """Epsilon-greedy: a uniform random action with probability epsilon, else argmax.
+
+    The paper's text states the probabilities the other way round; this follows the
+    intended, standard meaning (explore with probability epsilon).
+    """
+    k_explore, k_action = jax.random.split(key)
+    explore = jax.random.uniform(k_explore) < epsilon
+    random_action = jax.random.randint(k_action, (), 0, q_row.shape[0])
+    return jnp.where(explore, random_action, jnp.argmax(q_row)).astype(jnp.int32)
+
+
+def td_targets(
+    q: jax.Array,
+    reward: jax.Array,
+    next_state: jax.Array,
+    terminated: jax.Array,
+    gamma: jax.Array,
+) -> jax.Array:
+    """TD targets (B,): ``r + gamma * max_a Q(s', a)``, no bootstrap after termination.
+
+    Truncated transitions bootstrap: the episode was cut by the time limit, not ended
+    by the dynamics. ``next_state`` indexes the observation before auto-reset.
+    """
+    bootstrap = jnp.max(q[next_state], axis=-1)  # (B,)
+    return reward + gamma * jnp.where(terminated, 0.0, bootstrap)
+
+
+def td_update(
+    q: jax.Array,
+    state: jax.Array,
+    action: jax.Array,
+    target: jax.Array,
+    alpha: jax.Array,
+    mask: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array]:
+    """Batched Q update; returns (new Q (S, A), per-cell sample counts (S, A)).
+
+    Every cell hit by one or more transitions of the batch moves by ``alpha`` times the
+    mean TD error of those transitions: ``Q += alpha * sum(delta) / count``. A single
+    transition gives exactly the paper's eq. 5; duplicates average instead of letting an
+    arbitrary writer win. ``mask`` drops transitions (e.g. physics faults) entirely.
+    """
+    mask = jnp.ones_like(target, dtype=bool) if mask is None else mask
+    delta = jnp.where(mask, target - q[state, action], 0.0)  # (B,)
+    weight = mask.astype(q.dtype)  # (B,)
+    delta_sum = jnp.zeros_like(q).at[state, action].add(delta)  # (S, A)
+    count = jnp.zeros_like(q).at[state, action].add(weight)  # (S, A)
+    q_new = q + alpha * delta_sum / jnp.maximum(count, 1.0)
+    return q_new, count.astype(jnp.int32)
+
+
+def decay_schedule(init: float, final: float, steps: int, shape: str) -> optax.Schedule:
+    """Schedule from ``init`` to ``final`` over ``steps`` transitions, then constant."""
+    if shape == "linear":
+        return optax.linear_schedule(init, final, max(int(steps), 1))
+    if shape == "exponential":
+        # Reach ``final`` after ``steps``; clipped at ``final`` afterwards.
+        rate = (final / init) if final > 0 else 1e-6
+        return optax.exponential_decay(
+            init, max(int(steps), 1), rate, end_value=final, staircase=False
+        )
+    if shape == "cosine":
+        return optax.cosine_decay_schedule(init, max(int(steps), 1), alpha=final / init)
+    raise ValueError(f"unknown schedule shape {shape!r}; valid: linear, exponential, cosine")
+
+
+def greedy_policy(
+    q: jax.Array, bins: tuple[int, ...], ranges: jax.Array
+) -> Callable[[jax.Array], jax.Array]:
+    """Policy observation (4,) -> argmax action of the Q-table (no exploration)."""
+
+    def policy(obs: jax.Array) -> jax.Array:
+        return jnp.argmax(q[discretize(obs, bins, ranges)]).astype(jnp.int32)
+
+    return policy

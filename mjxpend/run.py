@@ -1,0 +1,213 @@
+"""The training driver behind ``train.py``: chunks, progress, checkpoints, signals."""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from mjxpend import checkpoint, metrics
+from mjxpend.config import ConfigError, TrainConfig, config_diff, validate
+from mjxpend.evaluate import rollout
+from mjxpend.qlearning import greedy_policy
+from mjxpend.trainer import TrainState, hyper_from_config, make_train
+
+FINAL_EVAL_EPISODES = 100
+EVAL_SEED_OFFSET = 10_007  # evaluation starts never share keys with training
+
+
+def prepare_dir(ckpt_dir: str) -> Path:
+    """Create ``ckpt_dir`` and prove it is writable, before anything compiles."""
+    path = Path(ckpt_dir)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"--ckpt-dir {ckpt_dir} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as err:
+        raise ConfigError(f"--ckpt-dir {ckpt_dir} is not writable ({err.strerror})") from None
+    return path
+
+
+class StopFlag:
+    """SIGINT/SIGTERM set a flag; the loop saves and exits after the current chunk."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> StopFlag:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signal is not None:  # second signal: stop waiting
+            raise KeyboardInterrupt
+        self.signal = signum
+        print(
+            f"\n{signal.Signals(signum).name}: finishing this chunk, then saving",
+            file=sys.stderr,
+        )
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _chunk_record(ts: TrainState, log: Any, chunk: int, sps: float, wall: float) -> dict[str, Any]:
+    done = np.asarray(log.done)  # (T, B)
+    returns = np.asarray(log.returns)[done]  # completion order: time-major, env order
+    return {
+        "chunk": chunk,
+        "iteration": int(ts.iteration),
+        "env_steps": int(ts.env_steps),
+        "episodes": int(ts.episodes),
+        "returns": [int(r) for r in returns],
+        "mean_return_window": float(np.mean(np.asarray(ts.recent))),
+        "epsilon": float(np.asarray(log.epsilon)[-1]),
+        "alpha": float(np.asarray(log.alpha)[-1]),
+        "sps": sps,
+        "wall_s": wall,
+        "physics_faults": int(ts.physics_faults),
+        "solved": bool(ts.solved),
+        "solved_at_episode": int(ts.solved_at_episode),
+    }
+
+
+def greedy_success(config: TrainConfig, params: Any, q: jax.Array, episodes: int) -> dict:
+    """Greedy policy on fresh episodes: success rate and mean length."""
+    policy = greedy_policy(q, tuple(config.bins), jnp.asarray(config.obs_range))
+    key = jax.random.key(config.seed + EVAL_SEED_OFFSET)
+    res = jax.jit(lambda k: rollout(policy, params, k, episodes))(key)
+    length = np.asarray(res.length)
+    return {
+        "greedy_episodes": episodes,
+        "greedy_success_rate": float(np.mean(length >= params.max_steps)),
+        "greedy_mean_length": float(np.mean(length)),
+    }
+
+
+def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL_EPISODES) -> dict:
+    """Train per ``config`` in ``config.ckpt_dir``; return the summary (also written)."""
+    validate(config)
+    out = prepare_dir(config.ckpt_dir)
+    metrics_path = out / "metrics.jsonl"
+    mngr = checkpoint.manager(out, keep=config.keep_checkpoints)
+    have_ckpt = bool(mngr.all_steps())
+    if have_ckpt and not config.resume:
+        raise ConfigError(
+            f"{config.ckpt_dir} already holds checkpoints; pass --resume to continue "
+            "or choose another --ckpt-dir"
+        )
+    t_start = time.perf_counter()
+    trainer = make_train(config)
+    hyper = hyper_from_config(config)
+    template = jax.eval_shape(trainer.init, jax.random.key(config.seed))
+    if config.resume and have_ckpt:
+        saved, flat, step, warnings = checkpoint.load(out, fallback=True)
+        for w in warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        diff = config_diff(saved, config)
+        if diff:
+            raise ConfigError(
+                "--resume config does not match the checkpoint in "
+                f"{config.ckpt_dir}: {', '.join(diff)} differ"
+            )
+        ts = checkpoint.unflatten_state(flat, template)
+        metrics.truncate_after(metrics_path, int(ts.iteration))
+        print(f"resumed from step {step} ({int(ts.env_steps):,} env steps)", file=sys.stderr)
+    else:
+        if config.resume:
+            print(f"no checkpoint in {config.ckpt_dir}; starting fresh", file=sys.stderr)
+        ts = jax.jit(trainer.init)(jax.random.key(config.seed))
+        metrics_path.write_text("")
+    checkpoint.write_json_atomic(out / "config.json", dataclasses.asdict(config))
+
+    t_compile = time.perf_counter()
+    chunk_fn = jax.jit(trainer.chunk, donate_argnums=0).lower(ts, hyper).compile()
+    compile_s = time.perf_counter() - t_compile
+    setup_s = t_compile - t_start
+
+    start_chunk = int(ts.iteration) // config.chunk_iters
+    total = config.num_chunks * config.chunk_iters * config.num_envs
+    bar = tqdm(
+        total=total,
+        initial=int(ts.env_steps),
+        unit="step",
+        unit_scale=True,
+        disable=not progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+    train_s = 0.0
+    solved_wall = None
+    last_saved = -1
+    interrupted = None
+    with StopFlag() as stop:
+        for chunk in range(start_chunk, config.num_chunks):
+            if config.stop_when_solved and bool(ts.solved):
+                break
+            t0 = time.perf_counter()
+            ts, log = chunk_fn(ts, hyper)
+            jax.block_until_ready(ts.q)
+            dt = time.perf_counter() - t0
+            train_s += dt
+            sps = config.chunk_iters * config.num_envs / dt
+            record = _chunk_record(ts, log, chunk, sps, time.perf_counter() - t_start)
+            metrics.append(metrics_path, record)
+            if ts.solved and solved_wall is None:
+                solved_wall = time.perf_counter() - t_start
+            bar.update(config.chunk_iters * config.num_envs)
+            bar.set_postfix(
+                ep=record["episodes"],
+                mean50=f"{record['mean_return_window']:.0f}",
+                eps=f"{record['epsilon']:.3f}",
+                alpha=f"{record['alpha']:.3f}",
+                sps=f"{sps:,.0f}",
+                solved=f"@{record['solved_at_episode']}" if record["solved"] else "no",
+            )
+            if (chunk + 1) % config.ckpt_every == 0:
+                checkpoint.save(mngr, int(ts.iteration), ts, config)
+                last_saved = int(ts.iteration)
+            if stop.signal is not None:
+                interrupted = stop.signal
+                break
+        bar.close()
+        if last_saved != int(ts.iteration):
+            checkpoint.save(mngr, int(ts.iteration), ts, config)
+    wall_s = time.perf_counter() - t_start
+    summary: dict[str, Any] = {
+        "robot": config.robot,
+        "seed": config.seed,
+        "num_envs": config.num_envs,
+        "solved": bool(ts.solved),
+        "solved_at_episode": int(ts.solved_at_episode) if bool(ts.solved) else None,
+        "solved_at_env_step": int(ts.solved_at_step) if bool(ts.solved) else None,
+        "solved_wall_s": solved_wall,
+        "episodes": int(ts.episodes),
+        "env_steps": int(ts.env_steps),
+        "physics_faults": int(ts.physics_faults),
+        "wall_s": wall_s,
+        "setup_s": setup_s,
+        "compile_s": compile_s,
+        "train_s": train_s,
+        "sps": (int(ts.env_steps) - start_chunk * config.chunk_iters * config.num_envs)
+        / max(train_s, 1e-9),
+        "interrupted": signal.Signals(interrupted).name if interrupted else None,
+        "checkpoint_step": int(ts.iteration),
+    }
+    if final_eval and interrupted is None:
+        summary.update(greedy_success(config, trainer.params, ts.q, final_eval))
+    checkpoint.write_json_atomic(out / "summary.json", summary)
+    return summary

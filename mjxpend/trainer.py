@@ -1,0 +1,207 @@
+"""Batched tabular Q-learning on MJX environments, in the ``make_train(config)`` shape.
+
+One iteration acts in every environment, steps the physics and applies one batched
+scatter update to the shared Q-table. ``Trainer.chunk`` is a jitted ``lax.scan`` over
+``config.chunk_iters`` iterations; Python only loops over chunks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mjxpend import env as envlib
+from mjxpend.config import TrainConfig
+from mjxpend.qlearning import discretize, select_action, td_targets, td_update
+
+
+@struct.dataclass
+class Hyper:
+    """Traced hyperparameters: a sweep vmaps over these."""
+
+    eps_min: jax.Array
+    alpha_min: jax.Array
+    gamma: jax.Array
+
+
+@struct.dataclass
+class TrainState:
+    """Everything that makes training resumable bit for bit."""
+
+    q: jax.Array  # (S, 2) Q-table
+    visits: jax.Array  # (S, 2) int32 update counts
+    env_state: envlib.State  # batched (B,)
+    key: jax.Array
+    iteration: jax.Array  # () int32 batched steps done
+    env_steps: jax.Array  # () int32 transitions done
+    episodes: jax.Array  # () int32 completed episodes
+    recent: jax.Array  # (W,) returns of the last W completed episodes, oldest first
+    solved: jax.Array  # () bool
+    solved_at_episode: jax.Array  # () int32, -1 until solved
+    solved_at_step: jax.Array  # () int32 env steps when solved, -1 until solved
+    physics_faults: jax.Array  # () int32
+
+
+@struct.dataclass
+class StepLog:
+    """Per-iteration outputs of a chunk (stacked over the scan)."""
+
+    done: jax.Array  # (B,) bool
+    returns: jax.Array  # (B,) return of the episode that ended, else 0
+    epsilon: jax.Array  # ()
+    alpha: jax.Array  # ()
+
+
+def hyper_from_config(config: TrainConfig) -> Hyper:
+    """The traced hyperparameters a config asks for."""
+    return Hyper(
+        eps_min=jnp.float32(config.eps_final),
+        alpha_min=jnp.float32(config.alpha_final),
+        gamma=jnp.float32(config.gamma),
+    )
+
+
+def _shape(config: TrainConfig, steps: int) -> optax.Schedule:
+    """Unit schedule 1 -> 0 of the configured shape (optax), scaled by the caller."""
+    steps = max(int(steps), 1)
+    if config.schedule == "linear":
+        return optax.linear_schedule(1.0, 0.0, steps)
+    if config.schedule == "cosine":
+        return optax.cosine_decay_schedule(1.0, steps)
+    # Exponential: down to 1% of the span at ``steps``, then clamped to 0.
+    decay = optax.exponential_decay(1.0, steps, 0.01)
+    return lambda t: jnp.where(t < steps, decay(t), 0.0)
+
+
+def schedules(config: TrainConfig) -> tuple[Callable, Callable]:
+    """(epsilon(t, hyper), alpha(t, hyper)) as functions of transitions done."""
+    eps_shape = _shape(config, config.eps_decay_steps)
+    alpha_shape = _shape(config, config.alpha_decay_steps)
+
+    def epsilon(t: jax.Array, hyper: Hyper) -> jax.Array:
+        return hyper.eps_min + (1.0 - hyper.eps_min) * eps_shape(t)
+
+    def alpha(t: jax.Array, hyper: Hyper) -> jax.Array:
+        return hyper.alpha_min + (1.0 - hyper.alpha_min) * alpha_shape(t)
+
+    return epsilon, alpha
+
+
+def env_step(env_state: envlib.State, actions: jax.Array, params: envlib.EnvParams) -> envlib.State:
+    """Step a batch of environments (B,) with auto-reset."""
+    return jax.vmap(envlib.step, in_axes=(0, 0, None))(env_state, actions, params)
+
+
+def update_recent(
+    recent: jax.Array, episodes: jax.Array, done: jax.Array, returns: jax.Array, target: float
+) -> tuple[jax.Array, jax.Array]:
+    """Append this step's completed returns (env order) to the window; find a solve.
+
+    Returns the new window and the 1-based index of the first completed episode at
+    which the window mean reached ``target`` during this step (0 if none).
+    """
+    window = recent.shape[0]
+    order = jnp.argsort(~done, stable=True)  # completed first, in env order
+    fresh = returns[order]  # (B,)
+    n_done = jnp.sum(done)
+    seq = jnp.concatenate([recent, fresh])  # (W + B,)
+    csum = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seq)])  # (W + B + 1,)
+    m = jnp.arange(fresh.shape[0])  # (B,)
+    sums = csum[window + 1 + m] - csum[1 + m]  # window ending at the m-th new episode
+    valid = (m < n_done) & (episodes + m + 1 >= window)
+    hit = valid & (sums >= target * window)
+    first = jnp.where(jnp.any(hit), episodes + jnp.argmax(hit) + 1, 0)
+    new_recent = jax.lax.dynamic_slice(seq, (n_done,), (window,))
+    return new_recent, first.astype(jnp.int32)
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    """The compiled pieces of a training run."""
+
+    config: TrainConfig
+    params: envlib.EnvParams
+    init: Callable[[jax.Array], TrainState]
+    chunk: Callable[[TrainState, Hyper], tuple[TrainState, StepLog]]
+    train: Callable[[jax.Array, Hyper], tuple[TrainState, StepLog]]
+
+
+def make_train(config: TrainConfig, params: envlib.EnvParams | None = None) -> Trainer:
+    """Build init/chunk/train functions for ``config`` (not yet jitted)."""
+    params = envlib.make_params(config.env) if params is None else params
+    bins = tuple(config.bins)
+    ranges = jnp.asarray(config.obs_range, dtype=jnp.float32)  # (4,)
+    n_envs = config.num_envs
+    epsilon_fn, alpha_fn = schedules(config)
+    batch_discretize = jax.vmap(lambda o: discretize(o, bins, ranges))
+
+    def init(key: jax.Array) -> TrainState:
+        k_env, k_train = jax.random.split(key)
+        env_state = jax.vmap(envlib.reset, in_axes=(0, None))(
+            jax.random.split(k_env, n_envs), params
+        )
+        zero = jnp.zeros((), jnp.int32)
+        return TrainState(
+            q=jnp.full((config.n_states, 2), config.q_init, jnp.float32),
+            visits=jnp.zeros((config.n_states, 2), jnp.int32),
+            env_state=env_state,
+            key=k_train,
+            iteration=zero,
+            env_steps=zero,
+            episodes=zero,
+            recent=jnp.zeros((config.solved_window,), jnp.float32),
+            solved=jnp.array(False),
+            solved_at_episode=zero - 1,
+            solved_at_step=zero - 1,
+            physics_faults=zero,
+        )
+
+    def iteration(ts: TrainState, hyper: Hyper) -> tuple[TrainState, StepLog]:
+        key, k_act = jax.random.split(ts.key)
+        eps = epsilon_fn(ts.env_steps, hyper)
+        alpha = alpha_fn(ts.env_steps, hyper)
+        s = batch_discretize(ts.env_state.obs)  # (B,)
+        actions = jax.vmap(select_action, in_axes=(0, 0, None))(
+            jax.random.split(k_act, n_envs), ts.q[s], eps
+        )  # (B,)
+        nxt = env_step(ts.env_state, actions, params)
+        s_next = batch_discretize(nxt.final_obs)  # (B,) pre-reset next state
+        target = td_targets(ts.q, nxt.reward, s_next, nxt.terminated, hyper.gamma)
+        q, count = td_update(ts.q, s, actions, target, alpha, mask=~nxt.physics_fault)
+        done = nxt.terminated | nxt.truncated  # (B,)
+        returns = (nxt.episode_length - nxt.terminated.astype(jnp.int32)).astype(jnp.float32)
+        returns = jnp.where(done, returns, 0.0)  # (B,)
+        recent, first = update_recent(ts.recent, ts.episodes, done, returns, config.solved_return)
+        newly = (first > 0) & ~ts.solved
+        env_steps = ts.env_steps + n_envs
+        ts = ts.replace(
+            q=q,
+            visits=ts.visits + count,
+            env_state=nxt,
+            key=key,
+            iteration=ts.iteration + 1,
+            env_steps=env_steps,
+            episodes=ts.episodes + jnp.sum(done).astype(jnp.int32),
+            recent=recent,
+            solved=ts.solved | newly,
+            solved_at_episode=jnp.where(newly, first, ts.solved_at_episode),
+            solved_at_step=jnp.where(newly, env_steps, ts.solved_at_step),
+            physics_faults=ts.physics_faults + jnp.sum(nxt.physics_fault).astype(jnp.int32),
+        )
+        return ts, StepLog(done=done, returns=returns, epsilon=eps, alpha=alpha)
+
+    def chunk(ts: TrainState, hyper: Hyper) -> tuple[TrainState, StepLog]:
+        return jax.lax.scan(lambda c, _: iteration(c, hyper), ts, None, config.chunk_iters)
+
+    def train(key: jax.Array, hyper: Hyper) -> tuple[TrainState, StepLog]:
+        def body(ts: TrainState, _: None) -> tuple[TrainState, StepLog]:
+            return chunk(ts, hyper)
+
+        return jax.lax.scan(body, init(key), None, config.num_chunks)
+
+    return Trainer(config=config, params=params, init=init, chunk=chunk, train=train)
