@@ -10,7 +10,6 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-import optax
 
 
 def discretize(obs: jax.Array, bins: tuple[int, ...], ranges: jax.Array) -> jax.Array:
@@ -77,21 +76,6 @@ def td_update(
     count = jnp.zeros_like(q).at[state, action].add(weight)  # (S, A)
     q_new = q + alpha * delta_sum / jnp.maximum(count, 1.0)
     return q_new, count.astype(jnp.int32)
-
-
-def decay_schedule(init: float, final: float, steps: int, shape: str) -> optax.Schedule:
-    """Schedule from ``init`` to ``final`` over ``steps`` transitions, then constant."""
-    if shape == "linear":
-        return optax.linear_schedule(init, final, max(int(steps), 1))
-    if shape == "exponential":
-        # Reach ``final`` after ``steps``; clipped at ``final`` afterwards.
-        rate = (final / init) if final > 0 else 1e-6
-        return optax.exponential_decay(
-            init, max(int(steps), 1), rate, end_value=final, staircase=False
-        )
-    if shape == "cosine":
-        return optax.cosine_decay_schedule(init, max(int(steps), 1), alpha=final / init)
-    raise ValueError(f"unknown schedule shape {shape!r}; valid: linear, exponential, cosine")
 
 
 def greedy_policy(

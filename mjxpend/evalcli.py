@@ -1,0 +1,459 @@
+"""``eval.py``: evaluate a trained Q-table (or the LQR baseline) on fresh episodes.
+
+Stages: load the checkpoint, roll out the greedy policy, print a table and write
+``eval.json``, draw the figures, and optionally render a video (``--video``) and run
+the robustness study (``--perturb``). User errors print one ``error: ...`` line and
+exit 2.
+"""
+
+from __future__ import annotations
+
+import os
+
+# MuJoCo picks its GL backend when first imported; osmesa renders without a display.
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mjxpend import checkpoint, metrics, perturb, plots, video
+from mjxpend import env as envlib
+from mjxpend.checkpoint import CheckpointError
+from mjxpend.cli import Parser, fail
+from mjxpend.config import ConfigError, TrainConfig
+from mjxpend.evaluate import Rollout, rollout
+from mjxpend.lqr import lqr_action, lqr_gain
+from mjxpend.qlearning import greedy_policy
+from mjxpend.robot import ROBOTS, load_model, read_geometry
+
+CONTROLLERS: tuple[str, ...] = ("qlearning", "lqr")
+EVAL_SUBDIR = "eval"
+PERTURB_SEED_OFFSET = 7_919  # robustness starts never share keys with the main evaluation
+
+
+@struct.dataclass
+class PolicyParams:
+    """Traced inputs of the policy: one compiled rollout serves both controllers."""
+
+    q: jax.Array  # (S, 2) Q-table (zeros for the LQR baseline)
+    gain: jax.Array  # (4,) LQR gain
+    use_lqr: jax.Array  # () bool
+
+
+@dataclasses.dataclass(frozen=True)
+class Target:
+    """What is evaluated, on which task, and where the results go."""
+
+    controller: str
+    config: TrainConfig  # the checkpoint's config, or the default one for the robot
+    out_dir: Path
+    json_path: Path
+    source: Path | None  # training directory, if any
+    step: int | None  # checkpoint step, if any
+    flat: dict[str, np.ndarray] | None  # checkpoint arrays, if any
+
+
+def build_parser() -> Parser:
+    """Command line of ``eval.py``."""
+    p = Parser(
+        prog="eval.py",
+        description="Evaluate a trained Q-table (or the LQR baseline) on fresh episodes.",
+    )
+    p.add_argument("dir", nargs="?", type=Path, help="training directory (its --ckpt-dir)")
+    p.add_argument("--step", type=int, help="checkpoint step to load (default: the latest)")
+    p.add_argument("--episodes", type=int, default=100, help="fresh episodes (default: 100)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the starts (default: 0)")
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default="qlearning",
+        help="greedy Q-table of DIR, or the LQR baseline (default: qlearning)",
+    )
+    p.add_argument("--robot", choices=ROBOTS, help="robot for --controller lqr without DIR")
+    p.add_argument("--json", type=Path, help="write eval.json here instead of the output dir")
+    p.add_argument(
+        "--out-dir",
+        type=Path,
+        help="figures and results (default: DIR/eval, or eval_lqr_ROBOT for the baseline)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--video", action="store_true", help="render one greedy episode to MP4")
+    p.add_argument(
+        "--perturb", action="store_true", help="robustness study (success vs perturbations)"
+    )
+    p.add_argument(
+        "--perturb-episodes",
+        type=int,
+        default=32,
+        help="episodes per perturbation value (default: 32)",
+    )
+    return p
+
+
+def stage(message: str) -> None:
+    """One progress line on stdout (stderr is kept for warnings and the one error line)."""
+    print(f"[eval] {message}", flush=True)
+
+
+def quiet_closed_loop_errors() -> None:
+    """Drop the 'Event loop is closed' noise a failed orbax restore leaves behind.
+
+    When one array of a damaged checkpoint fails to read, orbax closes its asyncio
+    loop while tensorstore still completes the other reads; each completion then
+    raises inside a callback, after the real error was reported, and Python prints
+    a traceback per array. Everything else still reaches the previous hook.
+    """
+    previous = sys.unraisablehook
+    if getattr(previous, "quiets_closed_loop", False):
+        return
+
+    def hook(unraisable: Any) -> None:
+        err = unraisable.exc_value
+        if isinstance(err, RuntimeError) and str(err) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook.quiets_closed_loop = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
+
+
+def _one_line(err: BaseException) -> str:
+    """Message of ``err`` on one line (orbax errors can span many)."""
+    text = " ".join(str(err).split())
+    return text if len(text) <= 400 else text[:397] + "..."
+
+
+def resolve(ns: Any, parser: Parser) -> Target:
+    """Check the flags and load the checkpoint; CheckpointError/ConfigError on bad input."""
+    if ns.episodes <= 0:
+        parser.error(f"--episodes must be positive, got {ns.episodes}")
+    if ns.perturb_episodes <= 0:
+        parser.error(f"--perturb-episodes must be positive, got {ns.perturb_episodes}")
+    if ns.controller == "qlearning" and ns.dir is None:
+        parser.error("DIR is required (or pass --controller lqr --robot NAME)")
+    if ns.controller == "lqr" and ns.dir is None and ns.robot is None:
+        parser.error("--controller lqr needs --robot NAME or a training DIR")
+    step = flat = None
+    if ns.dir is not None:
+        stage(f"loading checkpoint from {ns.dir}")
+        quiet_closed_loop_errors()
+        config, flat, step, warnings = checkpoint.load(ns.dir, ns.step)
+        for w in warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        _check_arrays(config, flat, step)
+        if ns.robot is not None and ns.robot != config.robot:
+            raise ConfigError(
+                f"--robot {ns.robot} does not match the checkpoint's robot {config.robot}"
+            )
+        out_dir = ns.out_dir or Path(ns.dir) / EVAL_SUBDIR
+    else:
+        config = TrainConfig(env=envlib.EnvConfig(robot=ns.robot))
+        out_dir = ns.out_dir or Path(f"eval_lqr_{ns.robot}")
+    return Target(
+        controller=ns.controller,
+        config=config,
+        out_dir=out_dir,
+        json_path=ns.json or out_dir / "eval.json",
+        source=None if ns.dir is None else Path(ns.dir),
+        step=step,
+        flat=flat,
+    )
+
+
+def _check_arrays(config: TrainConfig, flat: dict[str, np.ndarray], step: int) -> None:
+    """The Q-table and visit counts must match the config that claims to have made them."""
+    expected = (config.n_states, 2)
+    for name in ("q", "visits"):
+        if name not in flat:
+            raise CheckpointError(f"checkpoint step {step} lacks array {name!r}")
+        if flat[name].shape != expected:
+            raise CheckpointError(
+                f"checkpoint step {step} was written by an incompatible config: {name!r} "
+                f"has shape {list(flat[name].shape)}, config bins give {list(expected)}"
+            )
+    if not np.all(np.isfinite(flat["q"])):
+        raise CheckpointError(f"checkpoint step {step} holds non-finite Q values")
+
+
+def policy_apply(config: TrainConfig) -> perturb.PolicyApply:
+    """``(PolicyParams, obs) -> action`` switching between greedy Q and LQR-sign."""
+    bins = tuple(config.bins)
+    ranges = jnp.asarray(config.obs_range, dtype=jnp.float32)
+
+    def apply(pp: PolicyParams, obs: jax.Array) -> jax.Array:
+        greedy = greedy_policy(pp.q, bins, ranges)(obs)
+        return jnp.where(pp.use_lqr, lqr_action(obs, pp.gain), greedy).astype(jnp.int32)
+
+    return apply
+
+
+def policy_params(target: Target, gain: jax.Array, controller: str | None = None) -> PolicyParams:
+    """Inputs that select ``controller`` (default: the evaluated one)."""
+    controller = controller or target.controller
+    if target.flat is not None:
+        q = jnp.asarray(target.flat["q"], dtype=jnp.float32)
+    else:
+        q = jnp.zeros((target.config.n_states, 2), jnp.float32)
+    return PolicyParams(q=q, gain=gain, use_lqr=jnp.array(controller == "lqr"))
+
+
+def summarize(res: Rollout, max_steps: int) -> dict[str, Any]:
+    """Episode statistics of a rollout (angles in degrees, displacement in cm)."""
+    length = np.asarray(res.length)
+    return {
+        "episodes": int(length.size),
+        "mean_length": float(np.mean(length)),
+        "min_length": int(np.min(length)),
+        "max_length": int(np.max(length)),
+        "success_rate": float(np.mean(length >= max_steps)),
+        "mean_abs_angle_deg": float(np.rad2deg(np.mean(np.asarray(res.mean_abs_angle)))),
+        "max_abs_angle_deg": float(np.rad2deg(np.max(np.asarray(res.max_abs_angle)))),
+        "max_abs_x_cm": float(100.0 * np.max(np.asarray(res.max_abs_x))),
+        "physics_faults": int(np.sum(np.asarray(res.physics_fault))),
+    }
+
+
+def print_table(result: dict[str, Any]) -> None:
+    """The headline numbers as a two-column table on stdout."""
+    step = result["checkpoint_step"]
+    source = "LQR baseline" if step is None else f"Q-table, checkpoint step {step}"
+    rows = [
+        ("controller", f"{result['controller']} ({source})"),
+        ("robot", result["robot"]),
+        ("episodes", f"{result['episodes']}"),
+        ("mean length", f"{result['mean_length']:.1f} / {result['max_steps']}"),
+        ("min length", f"{result['min_length']}"),
+        ("success rate", f"{result['success_rate']:.3f}"),
+        ("mean |c|", f"{result['mean_abs_angle_deg']:.3f} deg"),
+        ("max |c|", f"{result['max_abs_angle_deg']:.3f} deg"),
+        ("max |x|", f"{result['max_abs_x_cm']:.3f} cm"),
+    ]
+    if result["physics_faults"]:
+        rows.append(("physics faults", f"{result['physics_faults']}"))
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+
+
+def _episode_obs(res: Rollout, init_obs: jax.Array, index: int) -> np.ndarray:
+    """Observations (L + 1, 4) of one episode from its start to its last alive step."""
+    n = int(res.length[index])
+    obs = np.asarray(res.obs[:n, index])
+    return np.concatenate([np.asarray(init_obs[index])[None], obs])
+
+
+def make_figures(
+    target: Target, params: envlib.EnvParams, res: Rollout, init_obs: jax.Array
+) -> list[str]:
+    """Draw the figures for this target; return their paths."""
+    cfg, env = target.config, target.config.env
+    out = target.out_dir
+    label = "Q-learning" if target.controller == "qlearning" else "LQR baseline"
+    length = int(res.length[0])
+    written = [
+        plots.trajectory(
+            _episode_obs(res, init_obs, 0),
+            float(params.control_dt),
+            env.angle_limit_deg,
+            env.x_limit_cm,
+            f"{label}, {cfg.robot}: one greedy episode ({length} of {env.max_steps} steps)",
+            out / "trajectory.png",
+        )
+    ]
+    if target.source is not None:
+        records = metrics.read(target.source / "metrics.jsonl")
+        if records:
+            written.append(
+                plots.learning_curve(
+                    records,
+                    cfg.solved_window,
+                    cfg.solved_return,
+                    f"Q-learning, {cfg.robot}: reward per episode during training",
+                    out / "learning_curve.png",
+                )
+            )
+        else:
+            stage("no metrics.jsonl records: learning curve skipped")
+        assert target.flat is not None
+        written.append(
+            plots.policy_maps(
+                target.flat["q"],
+                target.flat["visits"],
+                tuple(cfg.bins),
+                tuple(cfg.obs_range),
+                f"Q-table of {cfg.robot} at checkpoint step {target.step}",
+                out / "policy.png",
+            )
+        )
+    return [str(p) for p in written]
+
+
+def make_video(
+    target: Target,
+    params: envlib.EnvParams,
+    apply: perturb.PolicyApply,
+    pp: PolicyParams,
+    key: jax.Array,
+) -> str | None:
+    """Render the first evaluation episode to MP4; return its path (None if skipped)."""
+    stage("video: compiling and running one MJX episode")
+    collect = video.make_collect(lambda obs: apply(pp, obs), params)
+    qpos, length = collect(key)
+    qpos = np.asarray(qpos)[: int(length) + 1]
+    stage(f"video: rendering {qpos.shape[0]} frames")
+    model = load_model(target.config.robot)
+    path = target.out_dir / "episode.mp4"
+    skipped = video.record(
+        qpos, model, read_geometry(model).torso_body, float(params.control_dt), path
+    )
+    if skipped:
+        print(skipped, file=sys.stderr)
+        return None
+    return str(path)
+
+
+def robustness(
+    target: Target,
+    params: envlib.EnvParams,
+    apply: perturb.PolicyApply,
+    gain: jax.Array,
+    episodes: int,
+    seed: int,
+) -> dict[str, Any]:
+    """Success rate per perturbation factor for the Q-table (if any) and the LQR baseline."""
+    model = load_model(target.config.robot)
+    ids = perturb.bodies(read_geometry(model), params)
+    table = perturb.factors(target.config.env.init_angle_deg)
+    key = jax.random.key(seed + PERTURB_SEED_OFFSET)
+    k_grid, k_run = jax.random.split(key)
+    perts = perturb.grid(k_grid, params, table, episodes)
+    n = int(perts.push.shape[0])
+    study = perturb.make_study(apply, params, ids)
+    controllers = ["lqr"] if target.flat is None else ["qlearning", "lqr"]
+    results: dict[str, Any] = {}
+    for name in controllers:
+        stage(f"perturb: {name} on {n} episodes ({len(table)} factors)")
+        t0 = time.perf_counter()
+        # Same starts and pushes for both controllers: a paired comparison.
+        lengths, survived = study(policy_params(target, gain, name), perts, k_run)
+        results[name] = perturb.summarize(
+            table, episodes, np.asarray(lengths), np.asarray(survived)
+        )
+        stage(f"perturb: {name} done in {time.perf_counter() - t0:.1f}s")
+    out = target.out_dir
+    report = {
+        "robot": target.config.robot,
+        "checkpoint_step": target.step,
+        "episodes_per_value": episodes,
+        "seed": seed,
+        "push_window_steps": list(perturb.PUSH_WINDOW),
+        "approximations": perturb.__doc__.split("Approximations", 1)[1].strip(),
+        "factors": {
+            f.name: {
+                "label": f.label,
+                "unit": f.unit,
+                "nominal": f.nominal,
+                "values": list(f.values),
+                **{c: results[c][f.name] for c in controllers},
+            }
+            for f in table
+        },
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint.write_json_atomic(out / "robustness.json", report)
+    plots.robustness(
+        table,
+        results,
+        episodes,
+        f"Robustness, {target.config.robot}",
+        out / "robustness.png",
+    )
+    return report
+
+
+def evaluate(target: Target, ns: Any) -> dict[str, Any]:
+    """Run every requested stage for ``target``; return the eval.json contents."""
+    t_start = time.perf_counter()
+    cfg = target.config
+    stage(f"building the {cfg.robot} environment")
+    params = envlib.make_params(cfg.env)
+    geom = read_geometry(load_model(cfg.robot))
+    gain = lqr_gain(geom.pole_length, float(params.control_dt))
+    apply = policy_apply(cfg)
+    pp = policy_params(target, gain)
+    episodes = ns.episodes
+
+    def run(pp: PolicyParams, key: jax.Array) -> tuple[Rollout, jax.Array]:
+        res = rollout(lambda obs: apply(pp, obs), params, key, episodes)
+        # The same keys as rollout's resets, so these are its episodes' first observations.
+        starts = jax.vmap(envlib.reset, in_axes=(0, None))(jax.random.split(key, episodes), params)
+        return res, starts.obs
+
+    key = jax.random.key(ns.seed)
+    stage(f"compiling and running {episodes} {target.controller} episodes")
+    t0 = time.perf_counter()
+    res, init_obs = jax.jit(run)(pp, key)
+    jax.block_until_ready(res.length)
+    rollout_s = time.perf_counter() - t0
+    result: dict[str, Any] = {
+        "robot": cfg.robot,
+        "controller": target.controller,
+        "checkpoint_step": target.step,
+        "checkpoint_dir": None if target.source is None else str(target.source),
+        "seed": ns.seed,
+        "max_steps": cfg.env.max_steps,
+        **summarize(res, cfg.env.max_steps),
+        "env": dataclasses.asdict(cfg.env),
+        "rollout_s": rollout_s,
+    }
+    print_table(result)
+    if target.controller == "lqr":
+        result["lqr_gain"] = [float(g) for g in np.asarray(gain)]
+    figures: list[str] = []
+    if not ns.no_plots:
+        stage("drawing figures")
+        figures = make_figures(target, params, res, init_obs)
+    result["figures"] = figures
+    if ns.video:
+        # Episode 0 of the evaluation: the video shows the trajectory figure's episode.
+        first_key = jax.random.split(key, episodes)[0]
+        result["video"] = make_video(target, params, apply, pp, first_key)
+    if ns.perturb:
+        report = robustness(target, params, apply, gain, ns.perturb_episodes, ns.seed)
+        result["robustness"] = str(target.out_dir / "robustness.json")
+        push = report["factors"]["push"]
+        nominal = push["values"].index(push["nominal"])
+        result["robustness_nominal_success"] = {
+            c: push[c]["success_rate"][nominal] for c in ("qlearning", "lqr") if c in push
+        }
+    result["wall_s"] = time.perf_counter() - t_start
+    target.json_path.parent.mkdir(parents=True, exist_ok=True)
+    checkpoint.write_json_atomic(target.json_path, result)
+    stage(f"wrote {target.json_path}" + (f" and figures in {target.out_dir}" if figures else ""))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse flags and evaluate; bad input exits 2 with one ``error:`` line."""
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    try:
+        target = resolve(ns, parser)
+        evaluate(target, ns)
+    except (CheckpointError, ConfigError) as err:
+        fail(_one_line(err))
+    except OSError as err:  # e.g. an output directory that cannot be written
+        fail(_one_line(err))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,241 @@
+"""Evaluation figures (matplotlib, Agg backend): trajectory, learning curve, policy maps."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; never needs a display
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.colors import ListedColormap, LogNorm
+from matplotlib.patches import Patch
+
+ANGLE_COLOR = "#c0392b"
+X_COLOR = "#2c6fbb"
+Q_COLOR = "#2c6fbb"
+LQR_COLOR = "#e67e22"
+ACTION_CMAP = ListedColormap(["#5d8ec9", "#e9a03b"])  # 0 backward, 1 forward
+DPI = 130
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def trajectory(
+    obs: np.ndarray,
+    dt: float,
+    angle_limit_deg: float,
+    x_limit_cm: float,
+    title: str,
+    path: Path,
+) -> Path:
+    """Pole tilt (deg) over body displacement (cm) vs time, with the failure limits."""
+    t = np.arange(obs.shape[0]) * dt
+    c = np.rad2deg(obs[:, 2])
+    x = obs[:, 0] * 100.0
+    fig, (ax_c, ax_x) = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
+    panels = (
+        (ax_c, c, angle_limit_deg, ANGLE_COLOR, "pole angle c [deg]", "(a) pole angle"),
+        (ax_x, x, x_limit_cm, X_COLOR, "body displacement x [cm]", "(b) body displacement"),
+    )
+    for ax, y, limit, color, ylabel, name in panels:
+        ax.axhspan(-limit, limit, color="0.93", zorder=0)
+        for sign in (-1, 1):
+            ax.axhline(sign * limit, color="0.35", lw=1.0, ls="--", zorder=1)
+        ax.axhline(0.0, color="0.6", lw=0.6, zorder=1)
+        ax.plot(t, y, color=color, lw=1.4, zorder=2)
+        ax.set_ylim(-1.25 * limit, 1.25 * limit)
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{name} (limit ±{limit:g})", loc="left", fontsize=10)
+        ax.grid(alpha=0.3)
+    ax_x.set_xlabel("time [s]")
+    ax_x.set_xlim(0.0, max(t[-1], dt))
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def running_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Mean over the last ``window`` values at each index (shorter at the start)."""
+    csum = np.concatenate([[0.0], np.cumsum(values, dtype=np.float64)])
+    idx = np.arange(1, len(values) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (csum[idx] - csum[lo]) / (idx - lo)
+
+
+def learning_curve(
+    records: Sequence[dict[str, Any]],
+    window: int,
+    target: float,
+    title: str,
+    path: Path,
+) -> Path:
+    """Episode returns and their running mean vs episodes, the target and the solve."""
+    returns = np.array([r for rec in records for r in rec.get("returns", [])], dtype=float)
+    episodes = np.arange(1, len(returns) + 1)
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    if len(returns):
+        ax.plot(episodes, returns, color="0.75", lw=0.6, label="episode return")
+        ax.plot(
+            episodes,
+            running_mean(returns, window),
+            color=Q_COLOR,
+            lw=2.0,
+            label=f"{window}-episode running mean",
+        )
+    else:
+        ax.text(
+            0.5, 0.5, "no completed episodes in metrics.jsonl", ha="center", transform=ax.transAxes
+        )
+    ax.axhline(target, color="#27ae60", ls="--", lw=1.3, label=f"solved threshold ({target:g})")
+    last = records[-1] if records else {}
+    if last.get("solved") and last.get("solved_at_episode", -1) > 0:
+        at = int(last["solved_at_episode"])
+        ax.axvline(at, color="#c0392b", lw=1.3, label=f"solved at episode {at:,}")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("reward per episode")
+    ax.set_xlim(0, max(len(returns), 1))
+    ax.set_ylim(0, None)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=9)
+    ax.set_title(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _edges(n: int, half: float, scale: float) -> np.ndarray:
+    return np.linspace(-half, half, n + 1) * scale
+
+
+def policy_maps(
+    q: np.ndarray,
+    visits: np.ndarray,
+    bins: tuple[int, ...],
+    obs_range: tuple[float, ...],
+    title: str,
+    path: Path,
+) -> Path:
+    """Greedy action on the (c, w) slice at x, v nearest 0, and visit-count coverage."""
+    shape = tuple(bins)
+    q = q.reshape(*shape, -1)  # (X, V, C, W, A)
+    counts = visits.reshape(*shape, -1).sum(axis=-1)  # (X, V, C, W)
+    # The bin holding x = 0 (and v = 0), as ``discretize`` would index it.
+    ix, iv = (min(int(np.floor(0.5 * n)), n - 1) for n in shape[:2])
+    action = np.argmax(q[ix, iv], axis=-1).astype(float)  # (C, W)
+    visited = counts[ix, iv] > 0
+    c_edges = _edges(shape[2], obs_range[2], 180 / np.pi)
+    w_edges = _edges(shape[3], obs_range[3], 180 / np.pi)
+    x_edges = _edges(shape[0], obs_range[0], 100.0)
+    v_edges = _edges(shape[1], obs_range[1], 100.0)
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8.6))
+    ax = axes[0, 0]
+    ax.set_facecolor("0.85")
+    ax.pcolormesh(
+        w_edges,
+        c_edges,
+        np.where(visited, action, np.nan),
+        cmap=ACTION_CMAP,
+        vmin=0,
+        vmax=1,
+        edgecolors="w",
+        linewidth=0.4,
+    )
+    ax.legend(
+        handles=[
+            Patch(color=ACTION_CMAP(0), label="0: move back"),
+            Patch(color=ACTION_CMAP(1), label="1: move forward"),
+            Patch(color="0.85", label="never visited"),
+        ],
+        loc="upper left",
+        fontsize=8,
+        framealpha=0.9,
+    )
+    ax.set_title(
+        f"greedy action at x ∈ [{x_edges[ix]:.2g}, {x_edges[ix + 1]:.2g}] cm, "
+        f"v ∈ [{v_edges[iv]:.2g}, {v_edges[iv + 1]:.2g}] cm/s",
+        fontsize=10,
+    )
+
+    maps = (
+        (axes[0, 1], counts[ix, iv], w_edges, c_edges, "visits on the same slice"),
+        (axes[1, 0], counts.sum(axis=(0, 1)), w_edges, c_edges, "visits summed over x, v"),
+        (axes[1, 1], counts.sum(axis=(2, 3)), v_edges, x_edges, "visits summed over c, w"),
+    )
+    for ax_m, data, xe, ye, name in maps:
+        ax_m.set_facecolor("0.85")
+        positive = data[data > 0]
+        norm = (
+            LogNorm(vmin=max(positive.min(), 1), vmax=max(positive.max(), 2))
+            if len(positive)
+            else None
+        )
+        mesh = ax_m.pcolormesh(
+            xe,
+            ye,
+            np.where(data > 0, data, np.nan),
+            cmap="viridis",
+            norm=norm,
+            edgecolors="w",
+            linewidth=0.4,
+        )
+        fig.colorbar(mesh, ax=ax_m, label="updates (log scale)")
+        ax_m.set_title(name, fontsize=10)
+    for ax_m in (axes[0, 0], axes[0, 1], axes[1, 0]):
+        ax_m.set_xlabel("pole rate w [deg/s]")
+        ax_m.set_ylabel("pole angle c [deg]")
+    axes[1, 1].set_xlabel("body velocity v [cm/s]")
+    axes[1, 1].set_ylabel("body displacement x [cm]")
+    covered = np.count_nonzero(counts) / counts.size
+    fig.suptitle(
+        f"{title}\n{covered:.0%} of {counts.size:,} states visited; "
+        "outer cells also hold everything beyond the binned range"
+    )
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def robustness(
+    table: Sequence[Any],
+    results: dict[str, dict[str, dict[str, list[float]]]],
+    episodes: int,
+    title: str,
+    path: Path,
+) -> Path:
+    """Success rate vs each perturbation factor, one line per controller."""
+    cols = 3
+    rows = int(np.ceil(len(table) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.3 * rows), squeeze=False)
+    styles = {"qlearning": ("Q-learning", Q_COLOR, "o"), "lqr": ("LQR baseline", LQR_COLOR, "s")}
+    for ax, factor in zip(axes.flat, table, strict=False):
+        for name, per_factor in results.items():
+            label, color, marker = styles.get(name, (name, "0.3", "^"))
+            ax.plot(
+                factor.values,
+                per_factor[factor.name]["success_rate"],
+                color=color,
+                marker=marker,
+                lw=1.6,
+                label=label,
+            )
+        ax.axvline(factor.nominal, color="0.5", ls=":", lw=1.0)
+        ax.set_ylim(-0.04, 1.04)
+        ax.set_xlabel(f"{factor.label} [{factor.unit}]")
+        ax.set_ylabel("success rate")
+        ax.set_title(factor.label, fontsize=10)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(table) :]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8, loc="lower left")
+    fig.suptitle(f"{title}\n{episodes} episodes per point; dotted line: nominal value")
+    fig.tight_layout()
+    return _save(fig, path)

@@ -1,0 +1,44 @@
+"""Small shared helpers for the tests (tiny configs, subprocess runner)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from mjxpend.config import TrainConfig
+from mjxpend.env import EnvConfig
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def tiny_config(ckpt_dir: Path, **kw) -> TrainConfig:
+    """A config small enough for 2 cores; every test that trains shares its shapes."""
+    base = dict(
+        env=EnvConfig(robot="model1"),
+        num_envs=8,
+        chunk_iters=25,
+        total_steps=8 * 25 * 4,
+        ckpt_every=2,
+        eps_decay_steps=2_000,
+        alpha_decay_steps=4_000,
+        ckpt_dir=str(ckpt_dir),
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def tiny_flags(ckpt_dir: Path, total_steps: int = 800) -> list[str]:
+    """The command-line spelling of ``tiny_config``."""
+    return [
+        "--robot", "model1", "--num-envs", "8", "--chunk-iters", "25", "--ckpt-every", "2",
+        "--eps-decay-steps", "2000", "--alpha-decay-steps", "4000",
+        "--total-steps", str(total_steps), "--ckpt-dir", str(ckpt_dir),
+    ]  # fmt: skip
+
+
+def run_script(args: list[str], timeout: float = 240, **kw) -> subprocess.CompletedProcess:
+    """Run a repo script in a subprocess with a hard timeout (MJX has been seen to hang)."""
+    return subprocess.run(
+        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, **kw
+    )

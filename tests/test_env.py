@@ -1,0 +1,165 @@
+"""Environment contracts: MJX vs native, limits, termination, auto-reset, jit/vmap."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from mjxpend import controller
+from mjxpend import env as envlib
+from mjxpend.robot import load_model, read_geometry
+
+
+def _actions(n: int) -> np.ndarray:
+    """A fixed forward/backward pattern that keeps the body inside the limits."""
+    return np.array([(t // 5) % 2 for t in range(n)], dtype=np.int32)
+
+
+def test_mjx_matches_native_mujoco(params1, physics_step_jit, reset_jit) -> None:
+    """1 s of the same commands: MJX and native MuJoCo agree on body and pole."""
+    state = reset_jit(jax.random.key(3), params1)
+    model = load_model("model1")
+    g = read_geometry(model)
+    data = mujoco.MjData(model)
+    data.qpos[:] = np.asarray(state.data.qpos)
+    data.qvel[:] = np.asarray(state.data.qvel)
+    data.ctrl[:] = np.asarray(state.data.ctrl)
+    n_ctrl = round(1.0 / float(params1.control_dt))
+    for a in _actions(n_ctrl):
+        q_prev = np.asarray(state.q_cmd)
+        state = physics_step_jit(state, jnp.int32(a), params1)
+        q_new = np.asarray(state.q_cmd)
+        for k in range(params1.substeps):
+            frac = (k + 1) / params1.substeps
+            data.ctrl[g.actuator_ids] = q_prev + frac * (q_new - q_prev)
+            mujoco.mj_step(model, data)
+        obs = np.asarray(state.obs)
+        assert abs(obs[0] - (data.qpos[0] - float(params1.x0))) < 1e-3
+    np.testing.assert_allclose(np.asarray(state.data.qpos), data.qpos, atol=2e-3)
+    hinge = data.qpos[g.pole_qpos_adr]
+    assert abs(np.asarray(state.data.qpos)[g.pole_qpos_adr] - hinge) < np.deg2rad(0.05)
+
+
+def test_rate_limit_never_exceeded(params1) -> None:
+    """Joint targets never move faster than the Table 1 cap, whatever the actions."""
+    cap = float(params1.max_joint_speed * params1.control_dt)
+    big = params1.replace(delta=jnp.float32(0.02))  # 1 m/s asked: the cap must bind
+    q, b = params1.q_stand, jnp.zeros(())
+    cmd = jax.jit(controller.command)
+    for a in [1] * 30 + [0] * 60 + [1, 0] * 10:
+        q_new, b_new = cmd(q, b, jnp.int32(a), big)
+        assert float(jnp.max(jnp.abs(q_new - q))) <= cap * (1 + 1e-5)
+        q, b = q_new, b_new
+    # The body command follows what was sent (to first order while the cap binds), so it
+    # never runs ahead of the joints; once the cap releases, targets and command agree.
+    np.testing.assert_allclose(
+        np.asarray(controller.body_targets(b, big)), np.asarray(q), atol=5e-3
+    )
+    for a in [1, 0, 0, 1]:
+        q, b = cmd(q, b, jnp.int32(a), params1)
+        assert float(jnp.max(jnp.abs(q - controller.body_targets(b, params1)))) < 1e-3
+
+
+def test_termination_exactly_at_thresholds(params1) -> None:
+    """|c| >= 4.1 deg or |x| >= 4.2 cm terminates; just inside does not."""
+    lim_c, lim_x = float(params1.angle_limit), float(params1.x_limit)
+    t = jnp.int32(1)
+    no = jnp.array(False)
+
+    def ends(x: float, c: float) -> bool:
+        obs = jnp.array([x, 0.0, c, 0.0], jnp.float32)
+        return bool(envlib.episode_end(obs, no, t, params1)[0])
+
+    assert ends(0.0, lim_c) and ends(0.0, -lim_c) and ends(lim_x, 0.0) and ends(-lim_x, 0.0)
+    below_c = float(np.nextafter(np.float32(lim_c), np.float32(0)))
+    below_x = float(np.nextafter(np.float32(lim_x), np.float32(0)))
+    assert not ends(below_x, below_c)
+    term, trunc = envlib.episode_end(jnp.zeros(4), jnp.array(True), t, params1)
+    assert bool(term) and not bool(trunc)  # a physics fault terminates
+
+
+def test_truncation_at_max_steps(params1) -> None:
+    """Step 500 truncates a live episode; a terminating step 500 is not truncated."""
+    zeros = jnp.zeros(4)
+    no = jnp.array(False)
+    for t, want in ((499, False), (500, True)):
+        term, trunc = envlib.episode_end(zeros, no, jnp.int32(t), params1)
+        assert not bool(term) and bool(trunc) == want
+    term, trunc = envlib.episode_end(jnp.array([0.0, 0, 1.0, 0]), no, jnp.int32(500), params1)
+    assert bool(term) and not bool(trunc)
+
+
+def test_truncation_through_step(params1, step_jit, reset_jit) -> None:
+    """The episode counter reaches max_steps inside ``step`` and reports truncation."""
+    state = reset_jit(jax.random.key(0), params1)
+    state = state.replace(t=jnp.int32(params1.max_steps - 1))
+    nxt = step_jit(state, jnp.int32(0), params1)
+    assert bool(nxt.truncated) and not bool(nxt.terminated)
+    assert int(nxt.episode_length) == params1.max_steps
+    assert int(nxt.t) == 0  # auto-reset
+
+
+def test_auto_reset_fresh_start_keeps_terminal_obs(params1, step_jit, reset_jit) -> None:
+    """A terminating step returns the pre-reset obs in final_obs and a new random start."""
+    state = reset_jit(jax.random.key(1), params1)
+    tilt = float(params1.angle_limit) + 0.01
+    qpos = state.data.qpos.at[params1.pole_qpos].set(tilt)
+    state = state.replace(data=state.data.replace(qpos=qpos))
+    starts = []
+    for _ in range(3):
+        nxt = step_jit(state, jnp.int32(1), params1)
+        assert bool(nxt.terminated) and not bool(nxt.truncated)
+        assert abs(float(nxt.final_obs[2])) >= float(params1.angle_limit)
+        assert abs(float(nxt.obs[2])) <= float(params1.init_angle) + 1e-3
+        assert int(nxt.t) == 0 and float(nxt.reward) == 0.0
+        starts.append(float(nxt.obs[2]))
+        state = nxt.replace(data=state.data)  # same terminal physics, advanced key
+    assert len(set(starts)) == 3  # never a cached start
+
+
+def test_jit_matches_no_jit(params1, step_jit, reset_jit) -> None:
+    """The same key and actions give the same state with and without jit."""
+    key = jax.random.key(7)
+    a = reset_jit(key, params1)
+    b = envlib.reset(key, params1)
+    np.testing.assert_array_equal(np.asarray(a.obs), np.asarray(b.obs))
+    a = step_jit(a, jnp.int32(1), params1)
+    with jax.disable_jit():
+        b = envlib.step(b, jnp.int32(1), params1)
+    np.testing.assert_allclose(np.asarray(a.obs), np.asarray(b.obs), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(a.data.qpos), np.asarray(b.data.qpos), atol=1e-6)
+
+
+def test_vmap_matches_python_loop(params1, step_jit, reset_jit) -> None:
+    """A vmapped batch equals stepping each environment alone."""
+    keys = jax.random.split(jax.random.key(11), 3)
+    actions = jnp.array([0, 1, 1], jnp.int32)
+    batch = jax.jit(jax.vmap(envlib.reset, in_axes=(0, None)))(keys, params1)
+    batch = jax.jit(jax.vmap(envlib.step, in_axes=(0, 0, None)))(batch, actions, params1)
+    for i in range(3):
+        one = step_jit(reset_jit(keys[i], params1), actions[i], params1)
+        np.testing.assert_allclose(np.asarray(batch.obs[i]), np.asarray(one.obs), atol=1e-6)
+
+
+def test_reset_draws_within_start_range(params1) -> None:
+    """Start tilts and rates are uniform within the configured ranges, pole-only."""
+    keys = jax.random.split(jax.random.key(5), 256)
+    states = jax.jit(jax.vmap(envlib.reset, in_axes=(0, None)))(keys, params1)
+    c = np.asarray(states.obs[:, 2])
+    w = np.asarray(states.obs[:, 3])
+    assert np.all(np.abs(c) <= float(params1.init_angle) + 1e-6)
+    assert np.all(np.abs(w) <= float(params1.init_rate) + 1e-6)
+    assert c.std() > 0.3 * float(params1.init_angle)  # genuinely random
+    np.testing.assert_allclose(np.asarray(states.obs[:, 0]), 0.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("robot", ["model2"])
+def test_unknown_fields_do_not_leak(robot: str) -> None:
+    """Params for another robot pick up that robot's geometry."""
+    p = envlib.make_params(envlib.EnvConfig(robot=robot))
+    g = read_geometry(load_model(robot))
+    assert float(p.upper_len) == pytest.approx(g.upper_len)
+    assert float(p.max_joint_speed) == pytest.approx(g.max_joint_speed)

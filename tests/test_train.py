@@ -1,0 +1,165 @@
+"""Trainer contracts: learning smoke test, exact resume, CLI, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import run_script, tiny_config, tiny_flags
+
+import train as train_script
+from mjxpend import checkpoint
+from mjxpend.config import ConfigError, config_from_dict, config_to_dict
+from mjxpend.evaluate import rollout
+from mjxpend.qlearning import greedy_policy
+from mjxpend.run import run
+from mjxpend.trainer import hyper_from_config, make_train
+
+
+def _q(ckpt_dir) -> np.ndarray:
+    _, flat, _, _ = checkpoint.load(ckpt_dir)
+    return flat["q"]
+
+
+def test_learning_smoke(tmp_path) -> None:
+    """A tiny batch learns: the greedy policy outlives the random one clearly."""
+    config = tiny_config(tmp_path, num_envs=16, total_steps=16 * 25 * 60)
+    trainer = make_train(config)
+    ts = jax.jit(trainer.init)(jax.random.key(0))
+    chunk = jax.jit(trainer.chunk)
+    hyper = hyper_from_config(config)
+    for _ in range(config.num_chunks):
+        ts, _ = chunk(ts, hyper)
+    ranges = jnp.asarray(config.obs_range)
+    key = jax.random.key(99)
+    learned = rollout(greedy_policy(ts.q, config.bins, ranges), trainer.params, key, 32)
+    coin = rollout(lambda o: (o[3] > 1e9).astype(jnp.int32), trainer.params, key, 32)
+    learned_len = float(np.mean(np.asarray(learned.length)))
+    random_like = float(np.mean(np.asarray(coin.length)))
+    assert np.all(np.isfinite(np.asarray(ts.q)))
+    assert int(ts.episodes) > 100
+    assert learned_len > 1.5 * random_like, (learned_len, random_like)
+
+
+def test_resume_is_exact(tmp_path) -> None:
+    """N steps, then --resume to 2N, equals 2N in one go (bit for bit)."""
+    n = 8 * 25 * 2
+    one = run(tiny_config(tmp_path / "a", total_steps=n), progress=False, final_eval=0)
+    assert one["env_steps"] == n
+    two = run(
+        tiny_config(tmp_path / "a", total_steps=2 * n, resume=True), progress=False, final_eval=0
+    )
+    ref = run(tiny_config(tmp_path / "b", total_steps=2 * n), progress=False, final_eval=0)
+    assert two["env_steps"] == ref["env_steps"] == 2 * n
+    np.testing.assert_array_equal(_q(tmp_path / "a"), _q(tmp_path / "b"))
+    assert two["episodes"] == ref["episodes"]
+
+
+def test_cli_smoke_writes_outputs(tmp_path) -> None:
+    """train.py with a tiny budget exits 0 and writes checkpoints, metrics, summary."""
+    out = tmp_path / "ck"
+    proc = run_script(["train.py", *tiny_flags(out)])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("robot", "seed", "solved", "solved_at_episode", "episodes", "env_steps",
+                "wall_s", "compile_s", "sps", "greedy_success_rate"):  # fmt: skip
+        assert key in summary
+    assert summary["env_steps"] == 800 and summary["robot"] == "model1"
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 4 and all("epsilon" in json.loads(x) for x in lines)
+    assert json.loads((out / "config.json").read_text())["num_envs"] == 8
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--robot", "model9"], "unknown robot 'model9'; valid robots: model1, model2"),
+        (["--num-envs", "0"], "--num-envs must be in 1..65536"),
+        (["--num-envs", "100000000"], "--num-envs must be in 1..65536"),
+        (["--total-steps", "-5"], "--total-steps must be positive"),
+        (["--eps-min", "1.5"], "--eps-min must be in [0, 1]"),
+        (["--alpha-min", "-0.1"], "--alpha-min must be in [0, 1]"),
+        (["--gamma", "1.0"], "--gamma must be in [0, 1)"),
+        (["--bins", "6,0,10,10"], "--bins must all be positive"),
+        (["--bins", "1000,1000,1000,1000"], "GiB"),
+        (["--bins", "a,b"], "comma-separated ints"),
+        (["--no-such-flag"], "unrecognized arguments"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(tmp_path, capsys, flags, message) -> None:
+    """User mistakes print one line naming the problem and exit 2 (no traceback)."""
+    with pytest.raises(SystemExit) as exc:
+        train_script.main(["--ckpt-dir", str(tmp_path / "x"), *flags])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
+    assert not (tmp_path / "x" / "checkpoints").exists()  # failed before any work
+
+
+def test_ckpt_dir_that_is_a_file(tmp_path, capsys) -> None:
+    """A --ckpt-dir that is a file is refused before compiling."""
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(SystemExit) as exc:
+        train_script.main(["--ckpt-dir", str(f)])
+    assert exc.value.code == 2
+    assert "is not a directory" in capsys.readouterr().err
+
+
+def test_ckpt_dir_not_writable(tmp_path, capsys, monkeypatch) -> None:
+    """An unwritable --ckpt-dir is refused before compiling."""
+    d = tmp_path / "ro"
+    d.mkdir()
+    d.chmod(0o500)
+    import os
+
+    if os.access(d, os.W_OK):  # root ignores permissions: emulate the OS refusal instead
+        from pathlib import Path
+
+        real = Path.write_text
+
+        def deny(self, *a, **k):
+            if self.parent == d:
+                raise PermissionError(13, "Permission denied")
+            return real(self, *a, **k)
+
+        monkeypatch.setattr(Path, "write_text", deny)
+    with pytest.raises(SystemExit) as exc:
+        train_script.main(["--ckpt-dir", str(d)])
+    assert exc.value.code == 2
+    assert "not writable" in capsys.readouterr().err
+
+
+def test_resume_with_mismatched_config_names_fields(tmp_path, capsys) -> None:
+    """--resume with other shapes or hyperparameters says which fields differ."""
+    run(tiny_config(tmp_path, total_steps=200), progress=False, final_eval=0)
+    flags = tiny_flags(tmp_path, total_steps=400)
+    with pytest.raises(SystemExit) as exc:
+        train_script.main([*flags, "--resume", "--gamma", "0.9", "--bins", "4,4,8,8"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "gamma" in err and "bins" in err and "differ" in err
+
+
+def test_existing_checkpoints_are_not_overwritten(tmp_path, capsys) -> None:
+    """Without --resume a directory holding checkpoints is refused."""
+    run(tiny_config(tmp_path, total_steps=200), progress=False, final_eval=0)
+    with pytest.raises(SystemExit) as exc:
+        train_script.main(tiny_flags(tmp_path, total_steps=400))
+    assert exc.value.code == 2 and "--resume" in capsys.readouterr().err
+
+
+def test_config_json_round_trip_and_rejects_bad_fields(tmp_path) -> None:
+    """Checkpoint configs are validated: unknown or ill-typed fields are rejected."""
+    config = tiny_config(tmp_path)
+    data = json.loads(json.dumps(config_to_dict(config)))
+    assert config_from_dict(data) == config
+    with pytest.raises(ConfigError, match="unknown config field"):
+        config_from_dict({**data, "exec": "os.system('x')"})
+    with pytest.raises(ConfigError, match="must be an int"):
+        config_from_dict({**data, "num_envs": "8"})
+    with pytest.raises(ConfigError, match="unknown robot"):
+        config_from_dict({**data, "env": {**data["env"], "robot": "r2d2"}})
