@@ -154,6 +154,19 @@ def load(
     raise CheckpointError(f"no loadable checkpoint in {ckpt_dir}: {last_error}")
 
 
+def quarantine_newer(ckpt_dir: str | Path, step: int) -> list[Path]:
+    """Move checkpoints newer than ``step`` (found damaged) aside into ``corrupt/``."""
+    moved = []
+    sub = Path(ckpt_dir) / SUBDIR
+    for p in sorted(sub.iterdir()):
+        if p.name.isdigit() and int(p.name) > step:
+            dest = Path(ckpt_dir) / "corrupt" / p.name
+            dest.parent.mkdir(exist_ok=True)
+            p.replace(dest)
+            moved.append(dest)
+    return moved
+
+
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON via a temporary file and rename, so readers never see half a file."""
     tmp = path.with_suffix(path.suffix + ".tmp")

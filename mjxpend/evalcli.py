@@ -264,7 +264,7 @@ def make_figures(
             float(params.control_dt),
             env.angle_limit_deg,
             env.x_limit_cm,
-            f"{label}, {cfg.robot}: one greedy episode ({length} of {env.max_steps} steps)",
+            f"{label}, {cfg.robot}: evaluation episode 0 ({length} of {env.max_steps} steps)",
             out / "trajectory.png",
         )
     ]

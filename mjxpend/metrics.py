@@ -11,8 +11,11 @@ from typing import Any
 def append(path: Path, record: dict[str, Any]) -> None:
     """Append one record as a single ``write`` of a full line, then fsync."""
     line = (json.dumps(record, separators=(",", ":")) + "\n").encode()
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    fd = os.open(path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
     try:
+        size = os.fstat(fd).st_size
+        if size and os.pread(fd, 1, size - 1) != b"\n":
+            line = b"\n" + line  # end a torn line left by a crash so this record parses
         os.write(fd, line)
         os.fsync(fd)
     finally:

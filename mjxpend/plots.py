@@ -44,10 +44,10 @@ def trajectory(
     x = obs[:, 0] * 100.0
     fig, (ax_c, ax_x) = plt.subplots(2, 1, figsize=(8, 5.2), sharex=True)
     panels = (
-        (ax_c, c, angle_limit_deg, ANGLE_COLOR, "pole angle c [deg]", "(a) pole angle"),
-        (ax_x, x, x_limit_cm, X_COLOR, "body displacement x [cm]", "(b) body displacement"),
+        (ax_c, c, angle_limit_deg, ANGLE_COLOR, "pole angle c [deg]", "(a) pole angle", "deg"),
+        (ax_x, x, x_limit_cm, X_COLOR, "body displacement x [cm]", "(b) body displacement", "cm"),
     )
-    for ax, y, limit, color, ylabel, name in panels:
+    for ax, y, limit, color, ylabel, name, unit in panels:
         ax.axhspan(-limit, limit, color="0.93", zorder=0)
         for sign in (-1, 1):
             ax.axhline(sign * limit, color="0.35", lw=1.0, ls="--", zorder=1)
@@ -55,7 +55,9 @@ def trajectory(
         ax.plot(t, y, color=color, lw=1.4, zorder=2)
         ax.set_ylim(-1.25 * limit, 1.25 * limit)
         ax.set_ylabel(ylabel)
-        ax.set_title(f"{name} (limit ±{limit:g})", loc="left", fontsize=10)
+        ax.set_title(
+            f"{name}; the episode fails outside ±{limit:g} {unit}", loc="left", fontsize=10
+        )
         ax.grid(alpha=0.3)
     ax_x.set_xlabel("time [s]")
     ax_x.set_xlim(0.0, max(t[-1], dt))
@@ -106,7 +108,8 @@ def learning_curve(
     ax.set_xlim(0, max(len(returns), 1))
     ax.set_ylim(0, None)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=9)
+    # Below the axes: inside, it would hide the threshold line or the curve's end.
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=4, fontsize=9, frameon=False)
     ax.set_title(title)
     fig.tight_layout()
     return _save(fig, path)
@@ -157,8 +160,9 @@ def policy_maps(
             Patch(color="0.85", label="never visited"),
         ],
         loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),  # where the other panels have their colour bar
         fontsize=8,
-        framealpha=0.9,
+        frameon=False,
     )
     ax.set_title(
         f"greedy action at x ∈ [{x_edges[ix]:.2g}, {x_edges[ix + 1]:.2g}] cm, "

@@ -118,6 +118,10 @@ def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL
         saved, flat, step, warnings = checkpoint.load(out, fallback=True)
         for w in warnings:
             print(f"warning: {w}", file=sys.stderr)
+        if warnings:  # damaged newer steps would block saving over their step numbers
+            for moved in checkpoint.quarantine_newer(out, step):
+                print(f"warning: moved damaged checkpoint to {moved}", file=sys.stderr)
+            mngr = checkpoint.manager(out, keep=config.keep_checkpoints)
         diff = config_diff(saved, config)
         if diff:
             raise ConfigError(

@@ -1,0 +1,258 @@
+"""eval.py: results and figures of a tiny checkpoint, one-line errors, the LQR baseline."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjxpend import evalcli, perturb, plots, video
+from mjxpend.config import TrainConfig
+from mjxpend.env import EnvConfig, make_params
+from mjxpend.robot import load_model, read_geometry
+from mjxpend.run import run
+
+ROOT = Path(__file__).resolve().parent.parent
+EVAL_PY = ROOT / "eval.py"
+FIELDS = (
+    "robot",
+    "episodes",
+    "mean_length",
+    "min_length",
+    "success_rate",
+    "mean_abs_angle_deg",
+    "max_abs_angle_deg",
+    "max_abs_x_cm",
+    "controller",
+    "checkpoint_step",
+)
+
+
+def eval_main(args: list[str]) -> int:
+    """Run eval in-process (shares compiled code across tests); return the exit code."""
+    try:
+        return evalcli.main(args)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+
+
+def eval_subprocess(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    """Run ``eval.py`` as users do, under a timeout."""
+    return subprocess.run(
+        ["timeout", "120", sys.executable, str(EVAL_PY), *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        check=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny model1 training run (a few hundred steps) with one checkpoint."""
+    out = tmp_path_factory.mktemp("ckpt") / "run"
+    config = TrainConfig(
+        env=EnvConfig(robot="model1"),
+        num_envs=8,
+        total_steps=800,
+        chunk_iters=25,
+        ckpt_dir=str(out),
+    )
+    run(config, progress=False, final_eval=0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def evaluated(ckpt: Path) -> tuple[Path, dict]:
+    """eval.py on the tiny checkpoint with its default outputs."""
+    assert eval_main([str(ckpt), "--episodes", "8", "--seed", "3"]) == 0
+    return ckpt / "eval", json.loads((ckpt / "eval" / "eval.json").read_text())
+
+
+def test_eval_json_fields(evaluated: tuple[Path, dict]) -> None:
+    _, result = evaluated
+    assert set(FIELDS) <= set(result)
+    assert result["robot"] == "model1"
+    assert result["controller"] == "qlearning"
+    assert result["episodes"] == 8
+    assert result["checkpoint_step"] == 100  # 800 steps / 8 envs
+    assert 1 <= result["min_length"] <= result["mean_length"] <= 500
+    assert 0.0 <= result["success_rate"] <= 1.0
+    assert 0.0 < result["mean_abs_angle_deg"] <= result["max_abs_angle_deg"]
+    # An episode ends on the first step past a limit, so maxima stay near the limits.
+    assert result["max_abs_angle_deg"] < 4.1 + 3.0
+    assert 0.0 <= result["max_abs_x_cm"] < 4.2 + 2.0
+
+
+def test_eval_figures(evaluated: tuple[Path, dict]) -> None:
+    out, result = evaluated
+    for name in ("trajectory.png", "learning_curve.png", "policy.png"):
+        path = out / name
+        assert path.stat().st_size > 10_000, name
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert str(path) in result["figures"]
+
+
+def test_eval_json_elsewhere_and_same_numbers(
+    ckpt: Path, evaluated: tuple[Path, dict], tmp_path: Path
+) -> None:
+    target = tmp_path / "sub" / "e.json"
+    args = [str(ckpt), "--episodes", "8", "--seed", "3", "--no-plots", "--json", str(target)]
+    assert eval_main(args) == 0
+    again = json.loads(target.read_text())
+    # Greedy policy, same seed: the evaluation is deterministic.
+    for key in ("mean_length", "min_length", "success_rate", "max_abs_x_cm"):
+        assert again[key] == evaluated[1][key]
+    assert again["figures"] == []
+
+
+def _corrupt(ckpt: Path, tmp_path: Path, kind: str) -> Path:
+    bad = tmp_path / kind
+    shutil.copytree(ckpt, bad, ignore=shutil.ignore_patterns("eval"))
+    step_dir = next((bad / "checkpoints").iterdir())
+    if kind == "truncated":
+        for f in (step_dir / "state" / "d").iterdir():
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    elif kind == "garbage-config":
+        (step_dir / "config" / "metadata").write_text("{not json")
+    elif kind == "incompatible":
+        meta = step_dir / "config" / "metadata"
+        data = json.loads(meta.read_text())
+        data["bins"] = [6, 4, 10, 12]
+        meta.write_text(json.dumps(data))
+    elif kind == "unknown-field":
+        meta = step_dir / "config" / "metadata"
+        data = json.loads(meta.read_text())
+        data["env"]["legs"] = 6
+        meta.write_text(json.dumps(data))
+    elif kind == "empty":
+        shutil.rmtree(step_dir)
+    return bad
+
+
+@pytest.mark.parametrize(
+    ("kind", "expect"),
+    [
+        ("missing", "no such directory"),
+        ("empty", "no checkpoint in"),
+        ("truncated", "corrupt or truncated"),
+        ("garbage-config", "corrupt or truncated"),
+        ("incompatible", "incompatible config"),
+        ("unknown-field", "incompatible config"),
+        ("bad-step", "no checkpoint step 7"),
+    ],
+)
+def test_bad_input_one_line_error(ckpt: Path, tmp_path: Path, kind: str, expect: str) -> None:
+    if kind == "missing":
+        args = [str(tmp_path / "nowhere")]
+    elif kind == "bad-step":
+        args = [str(ckpt), "--step", "7"]
+    else:
+        args = [str(_corrupt(ckpt, tmp_path, kind))]
+    proc = eval_subprocess([*args, "--no-plots"], cwd=tmp_path)
+    lines = [ln for ln in proc.stderr.splitlines() if "warp" not in ln]
+    assert proc.returncode == 2, proc.stderr
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and expect in lines[0]
+    assert "Traceback" not in proc.stdout + proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "expect"),
+    [
+        ([], "DIR is required"),
+        (["--controller", "lqr"], "needs --robot"),
+        (["--controller", "lqr", "--robot", "model9"], "invalid choice"),
+        (["--controller", "lqr", "--robot", "model1", "--episodes", "0"], "must be positive"),
+    ],
+)
+def test_usage_errors(args: list[str], expect: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert eval_main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "error:" in err[0] and expect in err[0]
+
+
+def test_robot_mismatch_is_an_error(ckpt: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert eval_main([str(ckpt), "--robot", "model2", "--no-plots"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: --robot model2 does not match the checkpoint's robot model1"]
+
+
+def test_lqr_baseline_balances_model2(tmp_path: Path) -> None:
+    out = tmp_path / "lqr.json"
+    args = ["--controller", "lqr", "--robot", "model2", "--episodes", "16", "--json", str(out)]
+    assert eval_main([*args, "--out-dir", str(tmp_path / "figs")]) == 0
+    result = json.loads(out.read_text())
+    assert result["controller"] == "lqr" and result["checkpoint_step"] is None
+    assert result["robot"] == "model2" and result["episodes"] == 16
+    assert result["success_rate"] >= 0.9
+    assert (tmp_path / "figs" / "trajectory.png").stat().st_size > 10_000
+
+
+def test_running_mean_matches_naive() -> None:
+    values = np.arange(1.0, 11.0)
+    got = plots.running_mean(values, 3)
+    want = [np.mean(values[max(0, i - 2) : i + 1]) for i in range(len(values))]
+    np.testing.assert_allclose(got, want)
+
+
+def test_perturbation_scales_the_right_fields() -> None:
+    params = make_params(EnvConfig(robot="model1"))
+    geom = read_geometry(load_model("model1"))
+    ids = perturb.bodies(geom, params)
+    table = perturb.factors(1.0)
+    perts = perturb.grid(jax.random.key(0), params, table, episodes=2)
+    n_values = sum(len(f.values) for f in table)
+    assert perts.push.shape == (2 * n_values,)
+    # Each row perturbs at most one factor; the others stay nominal.
+    nominal = perturb.nominal(params)
+    changed = np.zeros(perts.push.shape, int)
+    for name, value in nominal.items():
+        changed += ~np.isclose(np.abs(np.asarray(getattr(perts, name))), value)
+    assert changed.max() == 1 and changed.sum() > 0
+
+    one = jax.tree.map(lambda a: a[0], perts).replace(
+        pole_mass=jnp.float32(2.0), pole_length=jnp.float32(1.5), friction=jnp.float32(0.5)
+    )
+    m0, m1 = params.model, perturb.apply(params, one, ids).model
+    pole = geom.pole_body
+    assert float(m1.body_mass[pole]) == pytest.approx(2.0 * float(m0.body_mass[pole]))
+    np.testing.assert_allclose(m1.body_ipos[pole], 1.5 * np.asarray(m0.body_ipos[pole]))
+    ratio = np.asarray(m1.body_inertia[pole]) / np.asarray(m0.body_inertia[pole])
+    np.testing.assert_allclose(sorted(ratio), [2.0, 2.0 * 1.5**2, 2.0 * 1.5**2], rtol=1e-5)
+    np.testing.assert_allclose(m1.geom_friction[:, 0], 0.5 * np.asarray(m0.geom_friction[:, 0]))
+    assert float(m1.body_mass[geom.torso_body]) == float(m0.body_mass[geom.torso_body])
+
+
+def test_renderer_failure_skips_video(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    def no_gl(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("no GL")
+
+    monkeypatch.setattr(video.mujoco, "Renderer", no_gl)
+    model = load_model("model1")
+    qpos = np.tile(model.qpos0, (3, 1))
+    assert video.record(qpos, model, 1, 0.02, tmp_path / "v.mp4") == video.NO_GL
+    assert not (tmp_path / "v.mp4").exists()
+
+
+def test_video_writes_mp4(tmp_path: Path) -> None:
+    model = load_model("model1")
+    probe = video.open_renderer(model, 64, 48)
+    if probe is None:
+        pytest.skip("no OpenGL backend on this machine")
+    probe.close()
+    qpos = np.tile(model.qpos0, (5, 1))
+    path = tmp_path / "v.mp4"
+    assert video.record(qpos, model, 1, 0.02, path, width=160, height=120) is None
+    assert path.stat().st_size > 1_000
