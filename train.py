@@ -6,20 +6,37 @@ python train.py --robot model2 --num-envs 256
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import mjxpend  # noqa: F401  (XLA flags before JAX starts)
 from mjxpend.checkpoint import CheckpointError
 from mjxpend.cli import build_parser, config_from_args, fail
 from mjxpend.config import ConfigError, validate
 from mjxpend.run import run
+from mjxpend.sweep import parse_grid, plot, run_sweep
 
 
 def main(argv: list[str] | None = None) -> int:
     """Parse flags, train, print the summary; user errors exit 2 without a traceback."""
     parser = build_parser("train.py", "Tabular Q-learning on a quadruped balancing a pole.")
+    parser.add_argument(
+        "--sweep",
+        nargs="+",
+        metavar="NAME=V1,V2",
+        help="train a grid over eps_min/alpha_min/gamma as one vmapped program",
+    )
+    parser.add_argument("--seeds", type=int, help="seeds per sweep setting, from --seed on")
     ns = parser.parse_args(argv)
+    sweep_items, seeds = ns.__dict__.pop("sweep", None), ns.__dict__.pop("seeds", None)
     try:
         config = validate(config_from_args(ns))
+        if sweep_items or seeds:
+            results = run_sweep(config, parse_grid(sweep_items or []), seeds or 1)
+            out = Path(config.ckpt_dir)
+            plot(results, out / "sweep.png")
+            print((out / "sweep.md").read_text(), end="")
+            print(f"wrote {out / 'sweep.json'}, sweep.md, sweep.png")
+            return 0
         summary = run(config)
     except (ConfigError, CheckpointError) as err:
         fail(str(err))

@@ -18,6 +18,7 @@ from mjxpend.robot import ROBOTS
 PAPER_EPS_MIN: dict[str, float] = {"model1": 0.1, "model2": 0.01}
 PAPER_ALPHA_MIN: dict[str, float] = {"model1": 0.1, "model2": 0.3}
 SCHEDULES: tuple[str, ...] = ("linear", "exponential", "cosine")
+BATCH_UPDATES: tuple[str, ...] = ("sequential", "mean")
 MAX_NUM_ENVS = 65_536
 MAX_TABLE_BYTES = 4 * 2**30
 # Fields a resumed run may change: the budget and where/how it is saved.
@@ -61,11 +62,17 @@ class TrainConfig:
         "transitions over which alpha decays 1 -> alpha-min", default=400_000
     )
     schedule: str = _help(f"decay shape: {', '.join(SCHEDULES)}", default="exponential")
-    q_init: float = _help("initial value of every Q-table entry", default=0.0)
-    bins: tuple[int, ...] = _help("bins per observation dimension x,v,c,w", default=(6, 4, 10, 10))
+    batch_update: str = _help(
+        "duplicate (s, a) hits in one batched step: sequential (1-(1-alpha)^n) or mean",
+        default="sequential",
+    )
+    q_init: float = _help(
+        "initial value of every Q-table entry (100 = 1/(1-gamma): optimistic)", default=100.0
+    )
+    bins: tuple[int, ...] = _help("bins per observation dimension x,v,c,w", default=(6, 2, 12, 12))
     obs_range: tuple[float, ...] = _help(
         "half-width of the binned range per dimension, SI units (m, m/s, rad, rad/s)",
-        default=(0.03, 0.1, 0.035, 0.35),
+        default=(0.02, 0.1, 0.015, 0.2),
     )
     solved_window: int = _help("episodes in the solved criterion's window", default=50)
     solved_return: float = _help("mean return over the window that counts as solved", default=400.0)
@@ -121,6 +128,10 @@ def validate(config: TrainConfig) -> TrainConfig:
         (0.0 <= config.gamma < 1.0, f"--gamma must be in [0, 1), got {config.gamma}"),
         (config.eps_decay_steps > 0, "--eps-decay-steps must be positive"),
         (config.alpha_decay_steps > 0, "--alpha-decay-steps must be positive"),
+        (
+            config.batch_update in BATCH_UPDATES,
+            f"--batch-update must be one of {', '.join(BATCH_UPDATES)}",
+        ),
         (config.schedule in SCHEDULES, f"--schedule must be one of {', '.join(SCHEDULES)}"),
         (len(config.bins) == 4, f"--bins needs 4 values (x,v,c,w), got {len(config.bins)}"),
         (all(b > 0 for b in config.bins), f"--bins must all be positive, got {config.bins}"),

@@ -38,9 +38,9 @@ class EnvConfig:
     """Task definition: robot, control period, action size, start distribution, limits."""
 
     robot: str = "model2"
-    substeps: int = 4  # physics steps (5 ms each) per control step
-    delta_mm: float = 2.0  # body position increment per control step
-    init_angle_deg: float = 1.0  # start tilt drawn from U(-a, a)
+    substeps: int = 1  # physics steps (5 ms each) per control step; see docs/learning.md
+    delta_mm: float = 0.5  # body increment per control step (0.1 m/s at 5 ms)
+    init_angle_deg: float = 0.5  # start tilt drawn from U(-a, a)
     init_rate_deg: float = 2.0  # start pole rate drawn from U(-r, r) deg/s
     angle_limit_deg: float = 4.1
     x_limit_cm: float = 4.2

@@ -14,6 +14,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 import dataclasses
+import functools
 import sys
 import time
 from pathlib import Path
@@ -157,11 +158,21 @@ def resolve(ns: Any, parser: Parser) -> Target:
     else:
         config = TrainConfig(env=envlib.EnvConfig(robot=ns.robot))
         out_dir = ns.out_dir or Path(f"eval_lqr_{ns.robot}")
+    json_path = ns.json or out_dir / "eval.json"
+    # Fail on an unwritable destination now, not after minutes of compiling.
+    folders = [json_path.parent]
+    if ns.json is None or not ns.no_plots or ns.video or ns.perturb:
+        folders.append(out_dir)
+    for folder in folders:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(f"cannot create {folder}: {err.strerror}") from None
     return Target(
         controller=ns.controller,
         config=config,
         out_dir=out_dir,
-        json_path=ns.json or out_dir / "eval.json",
+        json_path=json_path,
         source=None if ns.dir is None else Path(ns.dir),
         step=step,
         flat=flat,
@@ -183,16 +194,42 @@ def _check_arrays(config: TrainConfig, flat: dict[str, np.ndarray], step: int) -
         raise CheckpointError(f"checkpoint step {step} holds non-finite Q values")
 
 
-def policy_apply(config: TrainConfig) -> perturb.PolicyApply:
-    """``(PolicyParams, obs) -> action`` switching between greedy Q and LQR-sign."""
-    bins = tuple(config.bins)
-    ranges = jnp.asarray(config.obs_range, dtype=jnp.float32)
+@dataclasses.dataclass(frozen=True)
+class MixedPolicy:
+    """``(PolicyParams, obs) -> action``: greedy Q-table or LQR-sign, per a traced flag.
 
-    def apply(pp: PolicyParams, obs: jax.Array) -> jax.Array:
-        greedy = greedy_policy(pp.q, bins, ranges)(obs)
+    Hashable by value, so jitted functions taking it as a static argument compile once
+    per table layout and serve both controllers and every checkpoint of that layout.
+    """
+
+    bins: tuple[int, ...]
+    obs_range: tuple[float, ...]
+
+    def __call__(self, pp: PolicyParams, obs: jax.Array) -> jax.Array:
+        """Action (int32) for one observation (4,)."""
+        ranges = jnp.asarray(self.obs_range, dtype=jnp.float32)
+        greedy = greedy_policy(pp.q, self.bins, ranges)(obs)
         return jnp.where(pp.use_lqr, lqr_action(obs, pp.gain), greedy).astype(jnp.int32)
 
-    return apply
+
+def mixed_policy(config: TrainConfig) -> MixedPolicy:
+    """The policy for ``config``'s table layout."""
+    return MixedPolicy(tuple(config.bins), tuple(float(r) for r in config.obs_range))
+
+
+@functools.partial(jax.jit, static_argnames=("policy", "episodes"))
+def evaluate_batch(
+    policy: MixedPolicy,
+    pp: PolicyParams,
+    params: envlib.EnvParams,
+    key: jax.Array,
+    episodes: int,
+) -> tuple[Rollout, jax.Array]:
+    """Rollout of ``episodes`` fresh episodes and their first observations (E, 4)."""
+    res = rollout(lambda obs: policy(pp, obs), params, key, episodes)
+    # The same keys as rollout's resets, so these are its episodes' first observations.
+    starts = jax.vmap(envlib.reset, in_axes=(0, None))(jax.random.split(key, episodes), params)
+    return res, starts.obs
 
 
 def policy_params(target: Target, gain: jax.Array, controller: str | None = None) -> PolicyParams:
@@ -299,21 +336,23 @@ def make_figures(
 def make_video(
     target: Target,
     params: envlib.EnvParams,
-    apply: perturb.PolicyApply,
+    policy: MixedPolicy,
     pp: PolicyParams,
     key: jax.Array,
 ) -> str | None:
     """Render the first evaluation episode to MP4; return its path (None if skipped)."""
+    model = load_model(target.config.robot)
+    probe = video.open_renderer(model, 64, 48)
+    if probe is None:  # before compiling the episode, which would be wasted
+        print(video.NO_GL, file=sys.stderr)
+        return None
+    probe.close()
     stage("video: compiling and running one MJX episode")
-    collect = video.make_collect(lambda obs: apply(pp, obs), params)
-    qpos, length = collect(key)
+    qpos, length = video.collect_qpos(policy, pp, params, key)
     qpos = np.asarray(qpos)[: int(length) + 1]
     stage(f"video: rendering {qpos.shape[0]} frames")
-    model = load_model(target.config.robot)
     path = target.out_dir / "episode.mp4"
-    skipped = video.record(
-        qpos, model, read_geometry(model).torso_body, float(params.control_dt), path
-    )
+    skipped = video.record(qpos, model, float(params.control_dt), path)
     if skipped:
         print(skipped, file=sys.stderr)
         return None
@@ -323,7 +362,7 @@ def make_video(
 def robustness(
     target: Target,
     params: envlib.EnvParams,
-    apply: perturb.PolicyApply,
+    policy: MixedPolicy,
     gain: jax.Array,
     episodes: int,
     seed: int,
@@ -336,14 +375,14 @@ def robustness(
     k_grid, k_run = jax.random.split(key)
     perts = perturb.grid(k_grid, params, table, episodes)
     n = int(perts.push.shape[0])
-    study = perturb.make_study(apply, params, ids)
     controllers = ["lqr"] if target.flat is None else ["qlearning", "lqr"]
     results: dict[str, Any] = {}
     for name in controllers:
         stage(f"perturb: {name} on {n} episodes ({len(table)} factors)")
         t0 = time.perf_counter()
         # Same starts and pushes for both controllers: a paired comparison.
-        lengths, survived = study(policy_params(target, gain, name), perts, k_run)
+        pp = policy_params(target, gain, name)
+        lengths, survived = perturb.study(policy, pp, params, perts, k_run, ids)
         results[name] = perturb.summarize(
             table, episodes, np.asarray(lengths), np.asarray(survived)
         )
@@ -355,7 +394,7 @@ def robustness(
         "episodes_per_value": episodes,
         "seed": seed,
         "push_window_steps": list(perturb.PUSH_WINDOW),
-        "approximations": perturb.__doc__.split("Approximations", 1)[1].strip(),
+        "approximations": list(perturb.NOTES),
         "factors": {
             f.name: {
                 "label": f.label,
@@ -387,20 +426,13 @@ def evaluate(target: Target, ns: Any) -> dict[str, Any]:
     params = envlib.make_params(cfg.env)
     geom = read_geometry(load_model(cfg.robot))
     gain = lqr_gain(geom.pole_length, float(params.control_dt))
-    apply = policy_apply(cfg)
+    policy = mixed_policy(cfg)
     pp = policy_params(target, gain)
     episodes = ns.episodes
-
-    def run(pp: PolicyParams, key: jax.Array) -> tuple[Rollout, jax.Array]:
-        res = rollout(lambda obs: apply(pp, obs), params, key, episodes)
-        # The same keys as rollout's resets, so these are its episodes' first observations.
-        starts = jax.vmap(envlib.reset, in_axes=(0, None))(jax.random.split(key, episodes), params)
-        return res, starts.obs
-
     key = jax.random.key(ns.seed)
     stage(f"compiling and running {episodes} {target.controller} episodes")
     t0 = time.perf_counter()
-    res, init_obs = jax.jit(run)(pp, key)
+    res, init_obs = evaluate_batch(policy, pp, params, key, episodes)
     jax.block_until_ready(res.length)
     rollout_s = time.perf_counter() - t0
     result: dict[str, Any] = {
@@ -425,9 +457,9 @@ def evaluate(target: Target, ns: Any) -> dict[str, Any]:
     if ns.video:
         # Episode 0 of the evaluation: the video shows the trajectory figure's episode.
         first_key = jax.random.split(key, episodes)[0]
-        result["video"] = make_video(target, params, apply, pp, first_key)
+        result["video"] = make_video(target, params, policy, pp, first_key)
     if ns.perturb:
-        report = robustness(target, params, apply, gain, ns.perturb_episodes, ns.seed)
+        report = robustness(target, params, policy, gain, ns.perturb_episodes, ns.seed)
         result["robustness"] = str(target.out_dir / "robustness.json")
         push = report["factors"]["push"]
         nominal = push["values"].index(push["nominal"])

@@ -4,28 +4,14 @@ Every episode carries its own ``Perturbation`` (vmapped), so one compiled rollou
 covers every factor value at once. Factors not under study stay at their nominal
 value (factor 1, the config's start tilt, no push).
 
-Approximations, all applied to the ``mjx.Model`` fields ``mjx.step`` reads:
-
-* Mass factors scale a body's ``body_mass`` and ``body_inertia`` together (same shape,
-  denser material). ``*_invweight0`` (only used to scale constraint softness) keeps
-  its nominal value.
-* Pole length: the pole touches nothing, so its geom matters only for rendering; a
-  uniform rod of length ``s L`` has its centre of mass at ``s L / 2`` and transverse
-  inertia ``m (s L)^2 / 12``. The study scales the pole's ``body_ipos`` by ``s`` and
-  its two transverse principal moments by ``s^2`` (the axial one is the capsule's
-  radius term and stays). The drawn pole keeps its nominal length.
-* Friction: MuJoCo gives a contact the larger friction of its two geoms, so scaling
-  only the feet would change nothing while the floor's is larger; the factor scales
-  the sliding friction of every geom (floor and feet alike).
-* The start pose is the nominal settled pose, so a heavier torso starts with a small
-  sag transient; that is part of what is being tested.
-* Push: a kick added to the pole hinge's angular velocity (random sign) just before
-  one control step drawn uniformly from ``PUSH_WINDOW``.
+The physics is changed through the ``mjx.Model`` fields ``mjx.step`` reads; ``NOTES``
+lists the approximations this takes (also written to robustness.json).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -39,6 +25,22 @@ from mjxpend.robot import RobotGeometry
 
 PolicyApply = Callable[[Any, jax.Array], jax.Array]  # (policy params, obs (4,)) -> action ()
 PUSH_WINDOW: tuple[int, int] = (50, 300)  # control steps in which the push lands
+NOTES: tuple[str, ...] = (
+    "Mass factors scale a body's body_mass and body_inertia together (same shape, denser "
+    "material); body/dof_invweight0, used only to scale constraint softness, stay nominal.",
+    "Pole length: the pole touches nothing, so its geom only matters for drawing. A uniform "
+    "rod of length s*L has its centre of mass at s*L/2 and transverse inertia m(sL)^2/12, so "
+    "the pole's body_ipos is scaled by s and its two transverse principal moments by s^2 "
+    "(the axial moment, from the capsule radius, stays). The LQR gain keeps the nominal "
+    "length: the controller does not know the change.",
+    "Friction: a contact takes the larger friction of its two geoms, so scaling only the feet "
+    "would change nothing while the floor's is as large; the factor scales the sliding "
+    "friction of every geom (floor and feet).",
+    "Every episode starts from the nominal settled pose, so a heavier or lighter torso begins "
+    "with a small sag transient; that is part of what is tested.",
+    f"Push: a kick of the given size and random sign added to the pole hinge's angular "
+    f"velocity just before one control step drawn uniformly from {list(PUSH_WINDOW)}.",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,21 +196,23 @@ def episode(
     return length, ~jnp.any(failed)
 
 
-def make_study(
-    policy: PolicyApply, params: envlib.EnvParams, ids: Bodies
-) -> Callable[[Any, Perturbation, jax.Array], tuple[jax.Array, jax.Array]]:
-    """Jitted ``(policy_params, perts (N,), key) -> (lengths (N,), survived (N,))``.
+@functools.partial(jax.jit, static_argnames=("policy", "ids"))
+def study(
+    policy: PolicyApply,
+    policy_params: Any,
+    params: envlib.EnvParams,
+    perts: Perturbation,
+    key: jax.Array,
+    ids: Bodies,
+) -> tuple[jax.Array, jax.Array]:
+    """(lengths (N,), survived (N,)) of one episode per perturbation in ``perts`` (N,).
 
-    The policy's parameters are an argument, not a constant, so one compilation serves
-    every policy that shares ``policy``'s code (e.g. a switch between two controllers).
+    ``policy`` must be hashable by value: with the policy's parameters and the env
+    params as arguments, every call with the same shapes reuses one compilation.
     """
-
-    def run(policy_params: Any, perts: Perturbation, key: jax.Array):
-        keys = jax.random.split(key, perts.push.shape[0])
-        one = lambda pert, k: episode(policy, policy_params, params, pert, k, ids)  # noqa: E731
-        return jax.vmap(one)(perts, keys)
-
-    return jax.jit(run)
+    keys = jax.random.split(key, perts.push.shape[0])
+    one = lambda pert, k: episode(policy, policy_params, params, pert, k, ids)  # noqa: E731
+    return jax.vmap(one)(perts, keys)
 
 
 def summarize(

@@ -239,7 +239,9 @@ def robustness(
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(table) :]:
         ax.axis("off")
-    axes.flat[0].legend(fontsize=8, loc="lower left")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.suptitle(f"{title}\n{episodes} episodes per point; dotted line: nominal value")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    # One legend for all panels, under them, so no curve is hidden.
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), frameon=False)
     return _save(fig, path)

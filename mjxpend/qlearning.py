@@ -61,20 +61,29 @@ def td_update(
     target: jax.Array,
     alpha: jax.Array,
     mask: jax.Array | None = None,
+    mode: str = "sequential",
 ) -> tuple[jax.Array, jax.Array]:
     """Batched Q update; returns (new Q (S, A), per-cell sample counts (S, A)).
 
-    Every cell hit by one or more transitions of the batch moves by ``alpha`` times the
-    mean TD error of those transitions: ``Q += alpha * sum(delta) / count``. A single
-    transition gives exactly the paper's eq. 5; duplicates average instead of letting an
-    arbitrary writer win. ``mask`` drops transitions (e.g. physics faults) entirely.
+    A cell hit by ``n`` transitions of the batch moves towards the mean of their
+    targets: ``Q += rate * mean(delta)``. With ``mode="sequential"`` the rate is
+    ``1 - (1 - alpha)^n``, exactly what ``n`` paper eq. 5 updates in a row towards that
+    mean target give; with ``mode="mean"`` it is ``alpha`` (one update per cell per
+    batch). Either way one transition gives eq. 5 and duplicates never depend on which
+    writer a scatter keeps. ``mask`` drops transitions (e.g. physics faults) entirely.
     """
     mask = jnp.ones_like(target, dtype=bool) if mask is None else mask
     delta = jnp.where(mask, target - q[state, action], 0.0)  # (B,)
     weight = mask.astype(q.dtype)  # (B,)
     delta_sum = jnp.zeros_like(q).at[state, action].add(delta)  # (S, A)
     count = jnp.zeros_like(q).at[state, action].add(weight)  # (S, A)
-    q_new = q + alpha * delta_sum / jnp.maximum(count, 1.0)
+    if mode == "sequential":
+        rate = 1.0 - (1.0 - alpha) ** count  # (S, A), 0 where count == 0
+    elif mode == "mean":
+        rate = alpha
+    else:
+        raise ValueError(f"unknown batch update mode {mode!r}; valid: sequential, mean")
+    q_new = q + rate * delta_sum / jnp.maximum(count, 1.0)
     return q_new, count.astype(jnp.int32)
 
 

@@ -172,7 +172,9 @@ def make_train(config: TrainConfig, params: envlib.EnvParams | None = None) -> T
         nxt = env_step(ts.env_state, actions, params)
         s_next = batch_discretize(nxt.final_obs)  # (B,) pre-reset next state
         target = td_targets(ts.q, nxt.reward, s_next, nxt.terminated, hyper.gamma)
-        q, count = td_update(ts.q, s, actions, target, alpha, mask=~nxt.physics_fault)
+        q, count = td_update(
+            ts.q, s, actions, target, alpha, mask=~nxt.physics_fault, mode=config.batch_update
+        )
         done = nxt.terminated | nxt.truncated  # (B,)
         returns = (nxt.episode_length - nxt.terminated.astype(jnp.int32)).astype(jnp.float32)
         returns = jnp.where(done, returns, 0.0)  # (B,)

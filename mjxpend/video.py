@@ -7,9 +7,11 @@ evaluated on); native MuJoCo only draws it: each frame sets ``qpos`` and calls
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -22,63 +24,71 @@ NO_GL = "video skipped: no OpenGL backend (install Debian libosmesa6 and set MUJ
 NO_FFMPEG = "video skipped: imageio-ffmpeg is not installed (pip install 'mjxpend[video]')"
 
 
-def make_collect(
-    policy: Callable[[jax.Array], jax.Array], params: envlib.EnvParams
-) -> Callable[[jax.Array], tuple[jax.Array, jax.Array]]:
-    """Jitted ``key -> (qpos (T + 1, nq), length ())`` of one episode from ``reset(key)``."""
+@functools.partial(jax.jit, static_argnames="policy")
+def collect_qpos(
+    policy: Callable[[Any, jax.Array], jax.Array],
+    policy_params: Any,
+    params: envlib.EnvParams,
+    key: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """(qpos (T + 1, nq), length ()) of one greedy episode from ``reset(key, params)``.
 
-    def collect(key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        state = envlib.reset(key, params)
+    ``policy(policy_params, obs)`` must be hashable by value so reruns reuse the
+    compilation; poses after the episode's end repeat its last one.
+    """
+    state = envlib.reset(key, params)
 
-        def one_step(carry: tuple[envlib.State, jax.Array], _: None):
-            state, alive = carry
-            nxt = envlib.physics_step(state, policy(state.obs), params)
-            # After the end keep the last pose so the caller can cut at ``length``.
-            nxt = jax.tree.map(lambda a, b: jnp.where(alive, a, b), nxt, state)
-            still = alive & ~nxt.terminated & ~nxt.truncated
-            return (nxt, still), (nxt.data.qpos, alive)
+    def one_step(carry: tuple[envlib.State, jax.Array], _: None):
+        state, alive = carry
+        nxt = envlib.physics_step(state, policy(policy_params, state.obs), params)
+        nxt = jax.tree.map(lambda a, b: jnp.where(alive, a, b), nxt, state)
+        still = alive & ~nxt.terminated & ~nxt.truncated
+        return (nxt, still), (nxt.data.qpos, alive)
 
-        (_, _), (qpos, alive) = jax.lax.scan(
-            one_step, (state, jnp.array(True)), None, params.max_steps
-        )
-        qpos = jnp.concatenate([state.data.qpos[None], qpos])  # (T + 1, nq)
-        return qpos, jnp.sum(alive)
-
-    return jax.jit(collect)
+    _, (qpos, alive) = jax.lax.scan(one_step, (state, jnp.array(True)), None, params.max_steps)
+    qpos = jnp.concatenate([state.data.qpos[None], qpos])  # (T + 1, nq)
+    return qpos, jnp.sum(alive)
 
 
 def open_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer | None:
     """An offscreen renderer, or None when no OpenGL backend can be created."""
     try:
-        return mujoco.Renderer(model, height=height, width=width)
+        with warnings.catch_warnings():
+            # GLFW warns once per failed call before raising; the caller reports once.
+            warnings.simplefilter("ignore")
+            return mujoco.Renderer(model, height=height, width=width)
     except Exception:  # GL backends fail with many types (ImportError, RuntimeError, ...)
         return None
 
 
-def _camera(model: mujoco.MjModel, data: mujoco.MjData, torso: int) -> mujoco.MjvCamera:
-    """Side view of the robot's sagittal plane, where the pole swings."""
+def _camera(model: mujoco.MjModel, data: mujoco.MjData) -> mujoco.MjvCamera:
+    """Side view of the sagittal plane (where the pole swings), feet to pole tip in frame."""
+    pole = model.geom("pole").id
+    top = float(data.geom_xpos[pole][2] + model.geom_size[pole][1])  # pole tip height
     cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
-    cam.trackbodyid = torso
-    cam.distance = 2.0
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.azimuth = 90.0  # look along +y: x runs left to right, the pole tilts in view
-    cam.elevation = -6.0
-    cam.lookat[:] = data.xpos[torso] + np.array([0.0, 0.0, 0.15])
+    cam.elevation = -5.0
+    half_fov = np.deg2rad(model.vis.global_.fovy) / 2
+    cam.distance = (0.5 * top + 0.15) / np.tan(half_fov)
+    cam.lookat[:] = (0.0, 0.0, 0.5 * top)
     return cam
 
 
 def render_frames(
-    renderer: mujoco.Renderer, model: mujoco.MjModel, qpos: np.ndarray, torso: int
+    renderer: mujoco.Renderer, model: mujoco.MjModel, qpos: np.ndarray
 ) -> list[np.ndarray]:
-    """RGB frames (H, W, 3) of the poses ``qpos`` (T, nq)."""
+    """RGB frames (H, W, 3) of the poses ``qpos`` (T, nq), the camera following the torso."""
     data = mujoco.MjData(model)
+    torso = model.body("torso").id
     frames = []
     cam = None
     for q in qpos:
         data.qpos[:] = q
         mujoco.mj_forward(model, data)
         if cam is None:
-            cam = _camera(model, data, torso)
+            cam = _camera(model, data)
+        cam.lookat[0] = data.xpos[torso][0]
         renderer.update_scene(data, camera=cam)
         frames.append(renderer.render().copy())
     return frames
@@ -102,25 +112,29 @@ def write_mp4(frames: list[np.ndarray], path: Path, fps: float) -> None:
 def record(
     qpos: np.ndarray,
     model: mujoco.MjModel,
-    torso: int,
     control_dt: float,
     path: Path,
     width: int = 640,
     height: int = 480,
 ) -> str | None:
-    """Render ``qpos`` (T, nq), one pose per control step, to ``path``; None or why skipped."""
-    # The models' single light leaves the side view dim; brighten only this render copy.
+    """Render ``qpos`` (T, nq), one pose per control step, to ``path``; None or why skipped.
+
+    ``model`` should be a copy for drawing only: its headlight is brightened.
+    """
+    # The models' single light leaves the side view dim.
     model.vis.headlight.ambient[:] = 0.35
     model.vis.headlight.diffuse[:] = 0.6
     renderer = open_renderer(model, width, height)
     if renderer is None:
         return NO_GL
     try:
-        frames = render_frames(renderer, model, qpos, torso)
+        frames = render_frames(renderer, model, qpos)
     finally:
         renderer.close()
     try:
         write_mp4(frames, path, fps=1.0 / control_dt)
     except ImportError:
         return NO_FFMPEG
+    except (RuntimeError, OSError) as err:  # e.g. no ffmpeg binary, or a broken pipe to it
+        return f"video skipped: MP4 encoding failed ({' '.join(str(err).split())[:200]})"
     return None

@@ -24,6 +24,8 @@ from mjxpend.robot import load_model, read_geometry
 from mjxpend.run import run
 
 ROOT = Path(__file__).resolve().parent.parent
+# Every rollout here uses this many episodes, so all share one compilation.
+EPISODES = "16"
 EVAL_PY = ROOT / "eval.py"
 FIELDS = (
     "robot",
@@ -76,16 +78,17 @@ def ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def evaluated(ckpt: Path) -> tuple[Path, dict]:
     """eval.py on the tiny checkpoint with its default outputs."""
-    assert eval_main([str(ckpt), "--episodes", "8", "--seed", "3"]) == 0
+    assert eval_main([str(ckpt), "--episodes", EPISODES, "--seed", "3"]) == 0
     return ckpt / "eval", json.loads((ckpt / "eval" / "eval.json").read_text())
 
 
 def test_eval_json_fields(evaluated: tuple[Path, dict]) -> None:
+    """eval.json holds every required field, with values consistent with the limits."""
     _, result = evaluated
     assert set(FIELDS) <= set(result)
     assert result["robot"] == "model1"
     assert result["controller"] == "qlearning"
-    assert result["episodes"] == 8
+    assert result["episodes"] == 16
     assert result["checkpoint_step"] == 100  # 800 steps / 8 envs
     assert 1 <= result["min_length"] <= result["mean_length"] <= 500
     assert 0.0 <= result["success_rate"] <= 1.0
@@ -96,6 +99,7 @@ def test_eval_json_fields(evaluated: tuple[Path, dict]) -> None:
 
 
 def test_eval_figures(evaluated: tuple[Path, dict]) -> None:
+    """The three figures are real, non-trivial PNGs listed in eval.json."""
     out, result = evaluated
     for name in ("trajectory.png", "learning_curve.png", "policy.png"):
         path = out / name
@@ -107,8 +111,9 @@ def test_eval_figures(evaluated: tuple[Path, dict]) -> None:
 def test_eval_json_elsewhere_and_same_numbers(
     ckpt: Path, evaluated: tuple[Path, dict], tmp_path: Path
 ) -> None:
+    """--json moves the results; the same seed gives the same numbers."""
     target = tmp_path / "sub" / "e.json"
-    args = [str(ckpt), "--episodes", "8", "--seed", "3", "--no-plots", "--json", str(target)]
+    args = [str(ckpt), "--episodes", EPISODES, "--seed", "3", "--no-plots", "--json", str(target)]
     assert eval_main(args) == 0
     again = json.loads(target.read_text())
     # Greedy policy, same seed: the evaluation is deterministic.
@@ -141,31 +146,49 @@ def _corrupt(ckpt: Path, tmp_path: Path, kind: str) -> Path:
     return bad
 
 
+def _bad_args(ckpt: Path, tmp_path: Path, kind: str) -> list[str]:
+    if kind == "missing":
+        return [str(tmp_path / "nowhere"), "--no-plots"]
+    if kind == "bad-step":
+        return [str(ckpt), "--step", "7", "--no-plots"]
+    return [str(_corrupt(ckpt, tmp_path, kind)), "--no-plots"]
+
+
 @pytest.mark.parametrize(
     ("kind", "expect"),
     [
         ("missing", "no such directory"),
-        ("empty", "no checkpoint in"),
         ("truncated", "corrupt or truncated"),
-        ("garbage-config", "corrupt or truncated"),
         ("incompatible", "incompatible config"),
-        ("unknown-field", "incompatible config"),
-        ("bad-step", "no checkpoint step 7"),
     ],
 )
-def test_bad_input_one_line_error(ckpt: Path, tmp_path: Path, kind: str, expect: str) -> None:
-    if kind == "missing":
-        args = [str(tmp_path / "nowhere")]
-    elif kind == "bad-step":
-        args = [str(ckpt), "--step", "7"]
-    else:
-        args = [str(_corrupt(ckpt, tmp_path, kind))]
-    proc = eval_subprocess([*args, "--no-plots"], cwd=tmp_path)
+def test_bad_input_subprocess(ckpt: Path, tmp_path: Path, kind: str, expect: str) -> None:
+    """eval.py itself: exit 2 and exactly one 'error:' line on stderr, no traceback."""
+    proc = eval_subprocess(_bad_args(ckpt, tmp_path, kind), cwd=tmp_path)
     lines = [ln for ln in proc.stderr.splitlines() if "warp" not in ln]
     assert proc.returncode == 2, proc.stderr
+    # A truncated checkpoint used to add one asyncio traceback per unread array.
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith("error: ") and expect in lines[0]
     assert "Traceback" not in proc.stdout + proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("kind", "expect"),
+    [
+        ("empty", "no checkpoint in"),
+        ("garbage-config", "corrupt or truncated"),
+        ("unknown-field", "incompatible config: unknown config field(s): env.legs"),
+        ("bad-step", "no checkpoint step 7"),
+    ],
+)
+def test_bad_input_in_process(
+    ckpt: Path, tmp_path: Path, kind: str, expect: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """More damaged inputs, in-process: exit 2 with one 'error:' line naming the problem."""
+    assert eval_main(_bad_args(ckpt, tmp_path, kind)) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and expect in lines[0]
 
 
 @pytest.mark.parametrize(
@@ -178,20 +201,23 @@ def test_bad_input_one_line_error(ckpt: Path, tmp_path: Path, kind: str, expect:
     ],
 )
 def test_usage_errors(args: list[str], expect: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """Flag errors are one-line usage errors with exit 2."""
     assert eval_main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "error:" in err[0] and expect in err[0]
 
 
 def test_robot_mismatch_is_an_error(ckpt: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--robot must agree with the checkpoint's robot."""
     assert eval_main([str(ckpt), "--robot", "model2", "--no-plots"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["error: --robot model2 does not match the checkpoint's robot model1"]
 
 
 def test_lqr_baseline_balances_model2(tmp_path: Path) -> None:
+    """The LQR-sign baseline survives nearly every model2 episode."""
     out = tmp_path / "lqr.json"
-    args = ["--controller", "lqr", "--robot", "model2", "--episodes", "16", "--json", str(out)]
+    args = ["--controller", "lqr", "--robot", "model2", "--episodes", EPISODES, "--json", str(out)]
     assert eval_main([*args, "--out-dir", str(tmp_path / "figs")]) == 0
     result = json.loads(out.read_text())
     assert result["controller"] == "lqr" and result["checkpoint_step"] is None
@@ -201,6 +227,7 @@ def test_lqr_baseline_balances_model2(tmp_path: Path) -> None:
 
 
 def test_running_mean_matches_naive() -> None:
+    """The learning curve's running mean equals the windowed mean."""
     values = np.arange(1.0, 11.0)
     got = plots.running_mean(values, 3)
     want = [np.mean(values[max(0, i - 2) : i + 1]) for i in range(len(values))]
@@ -208,6 +235,7 @@ def test_running_mean_matches_naive() -> None:
 
 
 def test_perturbation_scales_the_right_fields() -> None:
+    """One factor per episode; mass, length and friction change the intended fields."""
     params = make_params(EnvConfig(robot="model1"))
     geom = read_geometry(load_model("model1"))
     ids = perturb.bodies(geom, params)
@@ -236,23 +264,38 @@ def test_perturbation_scales_the_right_fields() -> None:
 
 
 def test_renderer_failure_skips_video(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """Without a GL backend the video is skipped with the one documented line."""
+
     def no_gl(*args: object, **kwargs: object) -> None:
         raise RuntimeError("no GL")
 
     monkeypatch.setattr(video.mujoco, "Renderer", no_gl)
     model = load_model("model1")
     qpos = np.tile(model.qpos0, (3, 1))
-    assert video.record(qpos, model, 1, 0.02, tmp_path / "v.mp4") == video.NO_GL
+    assert video.record(qpos, model, 0.02, tmp_path / "v.mp4") == video.NO_GL
     assert not (tmp_path / "v.mp4").exists()
 
 
 def test_video_writes_mp4(tmp_path: Path) -> None:
-    model = load_model("model1")
-    probe = video.open_renderer(model, 64, 48)
-    if probe is None:
-        pytest.skip("no OpenGL backend on this machine")
-    probe.close()
-    qpos = np.tile(model.qpos0, (5, 1))
+    """With osmesa a few poses become a playable MP4."""
+    # A subprocess: MuJoCo fixes its GL backend at first import, which may predate this file.
     path = tmp_path / "v.mp4"
-    assert video.record(qpos, model, 1, 0.02, path, width=160, height=120) is None
+    code = (
+        "import sys, numpy as np; from mjxpend import video; from mjxpend.robot import load_model; "
+        "m = load_model('model1'); q = np.tile(m.qpos0, (5, 1)); "
+        f"print(video.record(q, m, 0.02, __import__('pathlib').Path({str(path)!r}), 160, 120))"
+    )
+    env = {**os.environ, "MUJOCO_GL": "osmesa"}
+    proc = subprocess.run(
+        ["timeout", "60", sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    last = proc.stdout.strip().splitlines()[-1]  # earlier lines: import notices
+    if last == video.NO_GL:
+        pytest.skip("no OpenGL backend on this machine")
+    assert last == "None"
     assert path.stat().st_size > 1_000

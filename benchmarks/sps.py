@@ -1,0 +1,576 @@
+"""CPU steps-per-second benchmark: MJX versus the native MuJoCo a user would write instead.
+
+Measured side by side in one run, on the same robot MJCF and physics options:
+
+1. MJX physics: ``jit`` of a ``lax.scan`` over batched ``mjx.step`` (raw physics), and
+   over batched ``mjxpend.env.step`` (control steps, with controller and auto-reset);
+2. the training step of ``train.py`` (act + physics + scatter update), ``Trainer.chunk``;
+3. the native peer: ``mujoco.mj_step`` from a Python loop, one env, numpy Q-learner;
+4. the CPU limit: ``mujoco.rollout`` with several threads, open loop, physics only;
+5. compile time of the training step and time-to-first-step with and without the
+   JAX persistent compilation cache (fresh subprocesses), optionally time-to-solve.
+
+python benchmarks/sps.py --json out.json --md out.md --plot out.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import common  # also applies the project's XLA flags before JAX starts
+import jax
+import jax.numpy as jnp
+import mujoco
+import mujoco.rollout
+import numpy as np
+from mujoco import mjx
+from native_peer import NativePeer, PeerConsts, torso_pitch_np
+
+from mjxpend import env as envlib
+from mjxpend.config import TrainConfig
+from mjxpend.env import EnvConfig, EnvParams
+from mjxpend.robot import ROBOTS, load_model
+from mjxpend.trainer import hyper_from_config, make_train
+
+HERE = Path(__file__).resolve().parent
+
+
+def _timed_loop(compiled: Any, carry: Any, repeats: int) -> tuple[list[float], Any]:
+    """Time ``repeats`` calls of a donated ``carry -> carry`` function after one warm-up."""
+    holder = [carry]
+
+    def call() -> None:
+        holder[0] = jax.block_until_ready(compiled(holder[0]))
+
+    return common.time_calls(call, repeats), holder[0]
+
+
+def _compile(fn: Any, *args: Any) -> tuple[Any, float, float]:
+    """(compiled, lower seconds, compile seconds) of ``jax.jit``-wrapped ``fn``."""
+    t0 = time.perf_counter()
+    lowered = fn.lower(*args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    return compiled, t1 - t0, time.perf_counter() - t1
+
+
+def bench_mjx_physics(params: EnvParams, n: int, steps: int, repeats: int) -> dict[str, Any]:
+    """Raw ``mjx.step`` over ``steps`` control periods for ``n`` envs (fixed stand ctrl)."""
+    n_phys = steps * params.substeps
+    batched = jax.vmap(mjx.step, in_axes=(None, 0))
+
+    def run(data: mjx.Data) -> mjx.Data:
+        return jax.lax.scan(lambda d, _: (batched(params.model, d), None), data, None, n_phys)[0]
+
+    keys = jax.random.split(jax.random.key(0), n)
+    data = jax.vmap(envlib.reset, in_axes=(0, None))(keys, params).data
+    compiled, lower_s, compile_s = _compile(jax.jit(run, donate_argnums=0), data)
+    times, _ = _timed_loop(compiled, data, repeats)
+    t = common.median(times)
+    return {
+        "num_envs": n,
+        "physics_steps_per_s": n * n_phys / t,
+        "control_steps_per_s": n * steps / t,
+        "times_s": times,
+        "lower_s": lower_s,
+        "compile_s": compile_s,
+    }
+
+
+def bench_mjx_control(params: EnvParams, n: int, steps: int, repeats: int) -> dict[str, Any]:
+    """Batched ``env.step`` (controller, substeps, auto-reset) with alternating actions."""
+    vstep = jax.vmap(envlib.step, in_axes=(0, 0, None))
+
+    def run(state: envlib.State) -> envlib.State:
+        def body(s: envlib.State, i: jax.Array) -> tuple[envlib.State, None]:
+            # Alternate per env and per step: episodes end and auto-reset, as in training.
+            return vstep(s, (i + jnp.arange(n)) % 2, params), None
+
+        return jax.lax.scan(body, state, jnp.arange(steps))[0]
+
+    keys = jax.random.split(jax.random.key(0), n)
+    state = jax.vmap(envlib.reset, in_axes=(0, None))(keys, params)
+    compiled, lower_s, compile_s = _compile(jax.jit(run, donate_argnums=0), state)
+    times, _ = _timed_loop(compiled, state, repeats)
+    t = common.median(times)
+    return {
+        "num_envs": n,
+        "control_steps_per_s": n * steps / t,
+        "physics_steps_per_s": n * steps * params.substeps / t,
+        "times_s": times,
+        "lower_s": lower_s,
+        "compile_s": compile_s,
+    }
+
+
+def bench_train(
+    params: EnvParams, env_config: EnvConfig, n: int, steps: int, repeats: int
+) -> dict[str, Any]:
+    """The jitted training chunk of ``train.py`` (``chunk_iters=steps``) for ``n`` envs."""
+    config = TrainConfig(env=env_config, num_envs=n, chunk_iters=steps)
+    trainer = make_train(config, params=params)
+    hyper = hyper_from_config(config)
+    ts = jax.block_until_ready(jax.jit(trainer.init)(jax.random.key(0)))
+    # Donation as in mjxpend.run, so memory traffic matches the real trainer.
+    chunk = jax.jit(trainer.chunk, donate_argnums=0)
+    compiled, lower_s, compile_s = _compile(chunk, ts, hyper)
+    holder = [ts]
+
+    def call() -> None:
+        new_ts, _ = compiled(holder[0], hyper)
+        holder[0] = jax.block_until_ready(new_ts)
+
+    times = common.time_calls(call, repeats)
+    t = common.median(times)
+    return {
+        "num_envs": n,
+        "chunk_iters": steps,
+        "control_steps_per_s": n * steps / t,
+        "physics_steps_per_s": n * steps * params.substeps / t,
+        "times_s": times,
+        "lower_s": lower_s,
+        "compile_s": compile_s,
+        "physics_faults": int(holder[0].physics_faults),
+    }
+
+
+def bench_native_peer(env_config: EnvConfig, steps: int, repeats: int) -> dict[str, Any]:
+    """The Python-loop native MuJoCo Q-learner: control (and physics) steps per second."""
+    peer = NativePeer(TrainConfig(env=env_config))
+    times = common.time_calls(lambda: peer.run(steps), repeats)
+    t = common.median(times)
+    return {
+        "num_envs": 1,
+        "steps_per_call": steps,
+        "control_steps_per_s": steps / t,
+        "physics_steps_per_s": steps * env_config.substeps / t,
+        "times_s": times,
+        "episodes": peer.episodes,
+        "physics_faults": peer.physics_faults,
+    }
+
+
+def bench_rollout(
+    mj_model: mujoco.MjModel,
+    consts: PeerConsts,
+    n: int,
+    steps: int,
+    threads: int,
+    repeats: int,
+) -> dict[str, Any]:
+    """``mujoco.rollout`` of ``n`` open-loop trajectories (stand ctrl) on ``threads`` threads."""
+    n_phys = steps * consts.substeps
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    nstate = mujoco.mj_stateSize(mj_model, spec)
+    rng = np.random.default_rng(0)
+    d = mujoco.MjData(mj_model)
+    pitch = torso_pitch_np(consts.init_qpos[consts.root_qpos + 3 : consts.root_qpos + 7])
+    initial = np.empty((n, nstate))
+    for i in range(n):
+        # The env's start distribution: settled pose, pole at a random tilt and rate.
+        mujoco.mj_resetData(mj_model, d)
+        d.qpos[:] = consts.init_qpos
+        d.qvel[:] = consts.init_qvel
+        d.qpos[consts.pole_qpos] = rng.uniform(-consts.init_angle, consts.init_angle) - pitch
+        d.qvel[consts.pole_dof] = rng.uniform(-consts.init_rate, consts.init_rate)
+        mujoco.mj_getState(mj_model, d, initial[i], spec)
+    ctrl = np.zeros(mj_model.nu)
+    ctrl[consts.leg_ctrl] = consts.q_stand
+    # Inputs and outputs allocated once, so the timed calls only step physics.
+    control = np.broadcast_to(ctrl, (n, n_phys, mj_model.nu)).copy()
+    state_out = np.empty((n, n_phys, nstate))
+    sensor_out = np.empty((n, n_phys, mj_model.nsensordata))
+    datas = [mujoco.MjData(mj_model) for _ in range(threads)]
+
+    def call() -> None:
+        mujoco.rollout.rollout(
+            mj_model,
+            datas,
+            initial,
+            control,
+            nstep=n_phys,
+            state=state_out,
+            sensordata=sensor_out,
+            persistent_pool=True,
+        )
+
+    times = common.time_calls(call, repeats)
+    t = common.median(times)
+    if not np.all(np.isfinite(state_out)):
+        raise RuntimeError("mujoco.rollout produced non-finite states")
+    return {
+        "num_envs": n,
+        "threads": threads,
+        "physics_steps_per_s": n * n_phys / t,
+        "control_steps_per_s": n * steps / t,
+        "times_s": times,
+    }
+
+
+def first_step(robot: str, n: int, steps: int, cache_dir: str | None, timeout: float) -> dict:
+    """Run ``first_step.py`` in a fresh interpreter; its phase timings plus outer wall time."""
+    cmd = [
+        sys.executable,
+        str(HERE / "first_step.py"),
+        f"--robot={robot}",
+        f"--num-envs={n}",
+        f"--chunk-iters={steps}",
+    ]
+    if cache_dir:
+        cmd.append(f"--cache-dir={cache_dir}")
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"first_step.py failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    result["process_wall_s"] = wall
+    return result
+
+
+def bench_first_step(robot: str, n: int, steps: int, timeout: float) -> dict[str, Any]:
+    """Time-to-first-step without cache, with an empty cache and with a warm cache."""
+    out: dict[str, Any] = {"num_envs": n, "chunk_iters": steps}
+    out["no_cache"] = first_step(robot, n, steps, None, timeout)
+    with tempfile.TemporaryDirectory(prefix="mjxpend-jax-cache-") as cache:
+        out["cache_cold"] = first_step(robot, n, steps, cache, timeout)
+        out["cache_warm"] = first_step(robot, n, steps, cache, timeout)
+    return out
+
+
+def bench_time_to_solve(num_envs: int, extra: list[str], timeout: float) -> dict[str, Any]:
+    """Run ``train.py`` for every robot and read its ``summary.json``."""
+    keys = ("solved", "solved_wall_s", "compile_s", "wall_s", "solved_at_episode", "env_steps")
+    out: dict[str, Any] = {"num_envs": num_envs, "extra_args": extra}
+    for robot in ROBOTS:
+        with tempfile.TemporaryDirectory(prefix=f"mjxpend-tts-{robot}-") as tmp:
+            cmd = [
+                sys.executable,
+                str(common.REPO / "train.py"),
+                f"--robot={robot}",
+                f"--num-envs={num_envs}",
+                f"--ckpt-dir={tmp}/ckpt",
+                *extra,
+            ]
+            t0 = time.perf_counter()
+            proc = subprocess.run(
+                cmd, capture_output=True, text=True, timeout=timeout, check=False, cwd=common.REPO
+            )
+            wall = time.perf_counter() - t0
+            summary_path = Path(tmp) / "ckpt" / "summary.json"
+            if proc.returncode != 0 or not summary_path.exists():
+                raise RuntimeError(f"train.py {robot} failed ({proc.returncode}): {proc.stderr}")
+            summary = json.loads(summary_path.read_text())
+        out[robot] = {k: summary.get(k) for k in keys} | {"process_wall_s": wall}
+    return out
+
+
+def _by_n(rows: list[dict[str, Any]], n: int) -> dict[str, Any] | None:
+    return next((r for r in rows if r["num_envs"] == n), None)
+
+
+def ratios(result: dict[str, Any], ref_n: int) -> dict[str, Any]:
+    """Per-batch-size ratios to the native peer / rollout, and the two headline ratios."""
+    native = result["native_peer"]["control_steps_per_s"]
+    per_n = []
+    for n in result["settings"]["num_envs"]:
+        train = _by_n(result["train"], n)
+        phys = _by_n(result["mjx_physics"], n)
+        ctrl = _by_n(result["mjx_control"], n)
+        roll = _by_n(result["rollout"], n)
+        per_n.append(
+            {
+                "num_envs": n,
+                "train_vs_native_peer": train["control_steps_per_s"] / native,
+                "mjx_control_vs_native_peer": ctrl["control_steps_per_s"] / native,
+                "mjx_vs_rollout": phys["physics_steps_per_s"] / roll["physics_steps_per_s"],
+            }
+        )
+    ref = _by_n(per_n, ref_n)
+    return {
+        "per_num_envs": per_n,
+        "ratio_num_envs": ref_n,
+        "ratio_train_vs_native_peer": ref["train_vs_native_peer"],
+        "ratio_mjx_vs_rollout": ref["mjx_vs_rollout"],
+    }
+
+
+def to_markdown(result: dict[str, Any]) -> str:
+    """The benchmark as markdown tables."""
+    s = result["settings"]
+    rows = []
+    for n in s["num_envs"]:
+        phys, ctrl = _by_n(result["mjx_physics"], n), _by_n(result["mjx_control"], n)
+        train, roll = _by_n(result["train"], n), _by_n(result["rollout"], n)
+        ratio = _by_n(result["ratios"]["per_num_envs"], n)
+        rows.append(
+            [
+                str(n),
+                common.fmt(phys["physics_steps_per_s"]),
+                common.fmt(roll["physics_steps_per_s"]),
+                common.fmt(ctrl["control_steps_per_s"]),
+                common.fmt(train["control_steps_per_s"]),
+                common.fmt(ratio["train_vs_native_peer"], 2),
+                common.fmt(ratio["mjx_vs_rollout"], 2),
+                common.fmt(train["compile_s"], 1),
+            ]
+        )
+    header = [
+        "num envs",
+        "MJX physics steps/s",
+        f"rollout ({s['rollout_threads']} thr) physics steps/s",
+        "MJX env control steps/s",
+        "train control steps/s",
+        "train / native peer",
+        "MJX / rollout",
+        "train compile s",
+    ]
+    native = result["native_peer"]
+    fs = result.get("first_step")
+    parts = [
+        f"# mjxpend CPU benchmark ({s['robot']})",
+        "",
+        common.machine_md(result["machine"]),
+        "",
+        f"Control step = {s['substeps']} physics steps of {s['timestep_s'] * 1e3:g} ms; "
+        f"{s['steps']} control steps per timed call; median of {s['repeats']} repeats "
+        "after one warm-up call.",
+        "",
+        common.md_table(header, rows),
+        "",
+        f"Native peer (mj_step + numpy Q-learning, 1 env): "
+        f"{common.fmt(native['control_steps_per_s'])} control steps/s "
+        f"({common.fmt(native['physics_steps_per_s'])} physics steps/s).",
+        "",
+        f"**ratio_train_vs_native_peer** ({result['ratio_num_envs']} envs): "
+        f"{result['ratio_train_vs_native_peer']:.2f}  ",
+        f"**ratio_mjx_vs_rollout** ({result['ratio_num_envs']} envs): "
+        f"{result['ratio_mjx_vs_rollout']:.2f}",
+    ]
+    if fs:
+        fs_rows = [
+            [
+                mode,
+                common.fmt(fs[mode]["import_s"], 1),
+                common.fmt(fs[mode]["lower_s"], 1),
+                common.fmt(fs[mode]["compile_s"], 1),
+                common.fmt(fs[mode]["to_first_step_s"], 1),
+                common.fmt(fs[mode]["process_wall_s"], 1),
+            ]
+            for mode in ("no_cache", "cache_cold", "cache_warm")
+        ]
+        parts += [
+            "",
+            f"## Time to first training step ({fs['num_envs']} envs, fresh process)",
+            "",
+            common.md_table(
+                ["cache", "import s", "lower s", "compile s", "to first step s", "process s"],
+                fs_rows,
+            ),
+        ]
+    tts = result.get("time_to_solve")
+    if tts:
+        tts_rows = [
+            [
+                robot,
+                str(tts[robot]["solved"]),
+                common.fmt(tts[robot]["solved_wall_s"], 1),
+                common.fmt(tts[robot]["compile_s"], 1),
+                common.fmt(tts[robot]["wall_s"], 1),
+            ]
+            for robot in ROBOTS
+        ]
+        parts += [
+            "",
+            f"## Time to solve (train.py, {tts['num_envs']} envs)",
+            "",
+            common.md_table(["robot", "solved", "solved wall s", "compile s", "wall s"], tts_rows),
+        ]
+    return "\n".join(parts) + "\n"
+
+
+def plot(result: dict[str, Any], path: str) -> None:
+    """PNG: physics and control steps/s versus number of envs, one line per engine."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ns = result["settings"]["num_envs"]
+    fig, (ax_p, ax_c) = plt.subplots(1, 2, figsize=(11, 4.2))
+    thr = result["settings"]["rollout_threads"]
+    # (label, rows, marker style, colour); one colour per engine across both panels.
+    series_p = [
+        ("MJX mjx.step", result["mjx_physics"], "o-", "C0"),
+        ("MJX env.step", result["mjx_control"], "s-", "C1"),
+        (f"mujoco.rollout ({thr} thr)", result["rollout"], "^-", "C2"),
+    ]
+    series_c = [
+        ("MJX env.step", result["mjx_control"], "s-", "C1"),
+        ("training step", result["train"], "D-", "C3"),
+    ]
+    for ax, series, unit in ((ax_p, series_p, "physics"), (ax_c, series_c, "control")):
+        for label, rows, style, colour in series:
+            ys = [_by_n(rows, n)[f"{unit}_steps_per_s"] for n in ns]
+            ax.plot(ns, ys, style, color=colour, label=label)
+    native = result["native_peer"]
+    ax_p.axhline(native["physics_steps_per_s"], ls="--", c="k", label="native peer (1 env)")
+    ax_c.axhline(native["control_steps_per_s"], ls="--", c="k", label="native peer (1 env)")
+    for ax, title in ((ax_p, "physics steps/s"), (ax_c, "control steps/s")):
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xlabel("num envs")
+        ax.set_title(title)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"mjxpend CPU benchmark, {result['settings']['robot']}, {common.cpu_model()}")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command line of the benchmark."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--robot", default="model2", choices=ROBOTS)
+    p.add_argument("--num-envs", type=common.parse_ints, default=[1, 16, 64, 256, 1024])
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=50,
+        help="control steps per timed call, also the training chunk_iters (default %(default)s)",
+    )
+    p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")
+    p.add_argument("--native-steps", type=int, default=2000, help="control steps per native call")
+    p.add_argument("--rollout-threads", type=int, default=2)
+    p.add_argument(
+        "--ratio-num-envs",
+        type=int,
+        default=256,
+        help="batch size of the headline ratios (largest measured if not in --num-envs)",
+    )
+    p.add_argument(
+        "--first-step-num-envs",
+        type=int,
+        default=None,
+        help="batch size of the time-to-first-step runs (default: the ratio batch size)",
+    )
+    p.add_argument("--no-first-step", action="store_true", help="skip time-to-first-step")
+    p.add_argument("--first-step-timeout", type=float, default=1800.0)
+    p.add_argument("--time-to-solve", action="store_true", help="also run train.py per robot")
+    p.add_argument("--time-to-solve-num-envs", type=int, default=256)
+    p.add_argument("--time-to-solve-args", default="", help="extra train.py flags (one string)")
+    p.add_argument("--time-to-solve-timeout", type=float, default=4 * 3600.0)
+    p.add_argument("--json", default=None, help="write the results JSON here")
+    p.add_argument("--md", default=None, help="write a markdown table here")
+    p.add_argument("--plot", default=None, help="write a PNG plot here")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run every engine at every batch size and write JSON / markdown / plot."""
+    args = build_parser().parse_args(argv)
+    if args.steps <= 0 or args.repeats <= 0 or args.native_steps <= 0:
+        raise SystemExit("--steps, --repeats and --native-steps must be positive")
+    ns = sorted(set(args.num_envs))
+    ref_n = args.ratio_num_envs if args.ratio_num_envs in ns else max(ns)
+    if ref_n != args.ratio_num_envs:
+        print(f"note: ratios at {ref_n} envs ({args.ratio_num_envs} not measured)", file=sys.stderr)
+    # In-process compile times must be real compiles, never persistent-cache hits.
+    common.set_persistent_cache(None)
+    env_config = EnvConfig(robot=args.robot)
+    mj_model = load_model(args.robot)
+    opt = mj_model.opt
+    result: dict[str, Any] = {
+        "machine": common.machine_info(),
+        "settings": {
+            "robot": args.robot,
+            "num_envs": ns,
+            "steps": args.steps,
+            "repeats": args.repeats,
+            "native_steps": args.native_steps,
+            "rollout_threads": args.rollout_threads,
+            "substeps": env_config.substeps,
+            "timestep_s": float(opt.timestep),
+            "solver": mujoco.mjtSolver(opt.solver).name,
+            "iterations": int(opt.iterations),
+            "ls_iterations": int(opt.ls_iterations),
+            "cone": mujoco.mjtCone(opt.cone).name,
+            "integrator": mujoco.mjtIntegrator(opt.integrator).name,
+        },
+    }
+    t_total = time.perf_counter()
+    params = envlib.make_params(env_config, mj_model)
+    consts = PeerConsts.from_model(mj_model, env_config)
+
+    def log(msg: str) -> None:
+        print(f"[{time.perf_counter() - t_total:7.1f}s] {msg}", file=sys.stderr, flush=True)
+
+    log("native peer")
+    result["native_peer"] = bench_native_peer(env_config, args.native_steps, args.repeats)
+    for key in ("mjx_physics", "mjx_control", "train", "rollout"):
+        result[key] = []
+    for n in ns:
+        log(f"{n} envs: rollout")
+        result["rollout"].append(
+            bench_rollout(mj_model, consts, n, args.steps, args.rollout_threads, args.repeats)
+        )
+        log(f"{n} envs: MJX physics")
+        result["mjx_physics"].append(bench_mjx_physics(params, n, args.steps, args.repeats))
+        log(f"{n} envs: MJX control")
+        result["mjx_control"].append(bench_mjx_control(params, n, args.steps, args.repeats))
+        log(f"{n} envs: training step")
+        result["train"].append(bench_train(params, env_config, n, args.steps, args.repeats))
+    ref_train = _by_n(result["train"], ref_n)
+    result["compile"] = {
+        "num_envs": ref_n,
+        "train_lower_s": ref_train["lower_s"],
+        "train_compile_s": ref_train["compile_s"],
+    }
+    if not args.no_first_step:
+        fs_n = args.first_step_num_envs or ref_n
+        log(f"time to first step ({fs_n} envs, 3 subprocesses)")
+        result["first_step"] = bench_first_step(
+            args.robot, fs_n, args.steps, args.first_step_timeout
+        )
+    if args.time_to_solve:
+        log("time to solve (train.py per robot)")
+        result["time_to_solve"] = bench_time_to_solve(
+            args.time_to_solve_num_envs,
+            shlex.split(args.time_to_solve_args),
+            args.time_to_solve_timeout,
+        )
+    r = ratios(result, ref_n)
+    result["ratios"] = {"per_num_envs": r["per_num_envs"]}
+    result["ratio_num_envs"] = r["ratio_num_envs"]
+    result["ratio_train_vs_native_peer"] = r["ratio_train_vs_native_peer"]
+    result["ratio_mjx_vs_rollout"] = r["ratio_mjx_vs_rollout"]
+    result["machine"]["loadavg_end"] = list(os.getloadavg())
+    result["total_wall_s"] = time.perf_counter() - t_total
+
+    if args.json:
+        common.write_json(args.json, result)
+    if args.md:
+        Path(args.md).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.md).write_text(to_markdown(result))
+    if args.plot:
+        plot(result, args.plot)
+    log(
+        f"ratio_train_vs_native_peer={result['ratio_train_vs_native_peer']:.2f} "
+        f"ratio_mjx_vs_rollout={result['ratio_mjx_vs_rollout']:.2f} ({ref_n} envs)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""Sweeps: a vmapped grid equals separate runs; memory and grammar are checked."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import tiny_config
+
+from mjxpend import sweep
+from mjxpend.config import ConfigError
+from mjxpend.trainer import Hyper, hyper_from_config, make_train
+
+
+def test_vmapped_runs_equal_separate_runs(tmp_path) -> None:
+    """Run i of vmap(train) over hyperparameters and seeds equals that run alone."""
+    config = tiny_config(tmp_path, total_steps=8 * 25 * 2)
+    trainer = make_train(config)
+    seeds = jnp.array([0, 1])
+    hyper = Hyper(
+        eps_min=jnp.array([0.1, 0.01]),
+        alpha_min=jnp.array([0.3, 0.1]),
+        gamma=jnp.array([0.99, 0.9]),
+    )
+    keys = jax.vmap(jax.random.key)(seeds)
+    batched, _ = jax.jit(jax.vmap(trainer.train))(keys, hyper)
+    single = jax.jit(trainer.train)
+    for i in range(2):
+        h = jax.tree.map(lambda x, i=i: x[i], hyper)
+        alone, _ = single(jax.random.key(int(seeds[i])), h)
+        np.testing.assert_allclose(np.asarray(batched.q[i]), np.asarray(alone.q), atol=1e-5)
+        assert int(batched.episodes[i]) == int(alone.episodes)
+    assert not np.allclose(np.asarray(batched.q[0]), np.asarray(batched.q[1]))
+
+
+def test_run_sweep_writes_results(tmp_path) -> None:
+    """run_sweep trains the grid and writes sweep.json with one object per run."""
+    config = tiny_config(tmp_path, total_steps=8 * 25 * 2)
+    results = sweep.run_sweep(config, sweep.parse_grid(["eps_min=0.1,0.01"]), seeds=2)
+    saved = json.loads((tmp_path / "sweep.json").read_text())
+    assert saved == results and len(saved) == 4
+    for key in ("eps_min", "alpha_min", "seed", "solved", "solved_at_episode",
+                "greedy_success_rate"):  # fmt: skip
+        assert key in saved[0]
+    assert {r["seed"] for r in saved} == {0, 1}
+    assert "| 0.1 |" in (tmp_path / "sweep.md").read_text()
+
+
+def test_sweep_grammar_and_memory_refusal(tmp_path, monkeypatch) -> None:
+    """Bad --sweep items and grids that would not fit are clear errors."""
+    with pytest.raises(ConfigError, match="NAME=V1,V2"):
+        sweep.parse_grid(["lr=0.1"])
+    with pytest.raises(ConfigError, match="must be numbers"):
+        sweep.parse_grid(["eps_min=a,b"])
+    with pytest.raises(ConfigError, match=r"eps-min must be in \[0, 1\]"):
+        sweep.expand(tiny_config(tmp_path), {"eps_min": [2.0]}, 1)
+    monkeypatch.setattr(sweep, "MEMORY_LIMIT_BYTES", 1024)
+    with pytest.raises(ConfigError, match="GiB of state"):
+        sweep.run_sweep(tiny_config(tmp_path), {"eps_min": [0.1]}, seeds=2)
+
+
+def test_hyper_from_config_resolves_paper_defaults(tmp_path) -> None:
+    """Unset eps/alpha minimums take the paper's per-robot values."""
+    h = hyper_from_config(tiny_config(tmp_path))
+    assert float(h.eps_min) == pytest.approx(0.1) and float(h.alpha_min) == pytest.approx(0.1)
