@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -107,6 +108,28 @@ def _restore_one(mngr: ocp.CheckpointManager, step: int) -> tuple[TrainConfig, d
     return config, flat
 
 
+def quiet_closed_loop_errors() -> None:
+    """Drop the 'Event loop is closed' noise a failed orbax restore leaves behind.
+
+    When one array of a damaged checkpoint fails to read, orbax closes its asyncio
+    loop while tensorstore still completes the other reads; each completion then
+    raises inside a callback, after the real error was reported, and Python prints
+    a traceback per array. Everything else still reaches the previous hook.
+    """
+    previous = sys.unraisablehook
+    if getattr(previous, "quiets_closed_loop", False):
+        return
+
+    def hook(unraisable: Any) -> None:
+        err = unraisable.exc_value
+        if isinstance(err, RuntimeError) and str(err) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook.quiets_closed_loop = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
+
+
 def describe_dir(ckpt_dir: str | Path) -> Path:
     """Check that ``ckpt_dir`` exists and holds checkpoints; return its checkpoints path."""
     path = Path(ckpt_dir)
@@ -129,6 +152,7 @@ def load(
     checkpoint is skipped in favour of the next older one, and a warning says so.
     """
     describe_dir(ckpt_dir)
+    quiet_closed_loop_errors()
     mngr = manager(ckpt_dir)
     steps = sorted(mngr.all_steps(), reverse=True)
     if not steps:

@@ -72,13 +72,14 @@ class EnvParams:
     init_rate: jax.Array  # () [rad/s]
     upper_len: jax.Array  # ()
     lower_len: jax.Array  # ()
-    substeps: int = struct.field(pytree_node=False, default=4)
-    max_steps: int = struct.field(pytree_node=False, default=500)
-    leg_ctrl: tuple[int, ...] = struct.field(pytree_node=False, default=())
-    root_qpos: int = struct.field(pytree_node=False, default=0)
-    root_dof: int = struct.field(pytree_node=False, default=0)
-    pole_qpos: int = struct.field(pytree_node=False, default=0)
-    pole_dof: int = struct.field(pytree_node=False, default=0)
+    # Static: they set shapes or index arrays, so they are part of the compiled program.
+    substeps: int = struct.field(pytree_node=False)
+    max_steps: int = struct.field(pytree_node=False)
+    leg_ctrl: tuple[int, ...] = struct.field(pytree_node=False)
+    root_qpos: int = struct.field(pytree_node=False)
+    root_dof: int = struct.field(pytree_node=False)
+    pole_qpos: int = struct.field(pytree_node=False)
+    pole_dof: int = struct.field(pytree_node=False)
 
     @property
     def control_dt(self) -> jax.Array:
@@ -121,14 +122,16 @@ def settle(mj_model: mujoco.MjModel, geom: RobotGeometry, seconds: float) -> muj
     return data
 
 
-def make_params(config: EnvConfig, mj_model: mujoco.MjModel | None = None) -> EnvParams:
+def make_params(
+    config: EnvConfig, mj_model: mujoco.MjModel | None = None, device: jax.Device | None = None
+) -> EnvParams:
     """Compile the robot, settle it natively and pack everything ``step`` reads."""
     mj_model = load_model(config.robot) if mj_model is None else mj_model
     geom = read_geometry(mj_model)
     settled = settle(mj_model, geom, config.settle_s)
     f32 = lambda v: jnp.asarray(v, dtype=jnp.float32)  # noqa: E731
     return EnvParams(
-        model=mjx.put_model(mj_model),
+        model=mjx.put_model(mj_model, device=device),
         init_qpos=f32(settled.qpos),
         init_qvel=f32(settled.qvel),
         q_stand=f32(controller.stand_targets(geom)),

@@ -104,28 +104,6 @@ def stage(message: str) -> None:
     print(f"[eval] {message}", flush=True)
 
 
-def quiet_closed_loop_errors() -> None:
-    """Drop the 'Event loop is closed' noise a failed orbax restore leaves behind.
-
-    When one array of a damaged checkpoint fails to read, orbax closes its asyncio
-    loop while tensorstore still completes the other reads; each completion then
-    raises inside a callback, after the real error was reported, and Python prints
-    a traceback per array. Everything else still reaches the previous hook.
-    """
-    previous = sys.unraisablehook
-    if getattr(previous, "quiets_closed_loop", False):
-        return
-
-    def hook(unraisable: Any) -> None:
-        err = unraisable.exc_value
-        if isinstance(err, RuntimeError) and str(err) == "Event loop is closed":
-            return
-        previous(unraisable)
-
-    hook.quiets_closed_loop = True  # type: ignore[attr-defined]
-    sys.unraisablehook = hook
-
-
 def _one_line(err: BaseException) -> str:
     """Message of ``err`` on one line (orbax errors can span many)."""
     text = " ".join(str(err).split())
@@ -145,7 +123,6 @@ def resolve(ns: Any, parser: Parser) -> Target:
     step = flat = None
     if ns.dir is not None:
         stage(f"loading checkpoint from {ns.dir}")
-        quiet_closed_loop_errors()
         config, flat, step, warnings = checkpoint.load(ns.dir, ns.step)
         for w in warnings:
             print(f"warning: {w}", file=sys.stderr)

@@ -62,6 +62,7 @@ def td_update(
     alpha: jax.Array,
     mask: jax.Array | None = None,
     mode: str = "sequential",
+    reduce: Callable[[jax.Array], jax.Array] | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Batched Q update; returns (new Q (S, A), per-cell sample counts (S, A)).
 
@@ -71,12 +72,15 @@ def td_update(
     mean target give; with ``mode="mean"`` it is ``alpha`` (one update per cell per
     batch). Either way one transition gives eq. 5 and duplicates never depend on which
     writer a scatter keeps. ``mask`` drops transitions (e.g. physics faults) entirely.
+    ``reduce`` combines the per-cell sums and counts across shards (e.g. ``psum``).
     """
     mask = jnp.ones_like(target, dtype=bool) if mask is None else mask
     delta = jnp.where(mask, target - q[state, action], 0.0)  # (B,)
     weight = mask.astype(q.dtype)  # (B,)
     delta_sum = jnp.zeros_like(q).at[state, action].add(delta)  # (S, A)
     count = jnp.zeros_like(q).at[state, action].add(weight)  # (S, A)
+    if reduce is not None:
+        delta_sum, count = reduce(delta_sum), reduce(count)
     if mode == "sequential":
         rate = 1.0 - (1.0 - alpha) ** count  # (S, A), 0 where count == 0
     elif mode == "mean":

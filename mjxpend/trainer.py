@@ -131,19 +131,50 @@ class Trainer:
     train: Callable[[jax.Array, Hyper], tuple[TrainState, StepLog]]
 
 
-def make_train(config: TrainConfig, params: envlib.EnvParams | None = None) -> Trainer:
-    """Build init/chunk/train functions for ``config`` (not yet jitted)."""
+def make_train(
+    config: TrainConfig,
+    params: envlib.EnvParams | None = None,
+    axis_name: str | None = None,
+    num_shards: int = 1,
+) -> Trainer:
+    """Build init/chunk/train functions for ``config`` (not yet jitted).
+
+    With ``axis_name`` the functions run per shard inside ``shard_map``: each shard
+    steps ``num_envs / num_shards`` environments, the TD sums and counts are summed
+    over the axis and completed episodes gathered, so every shard keeps the same table
+    and the run follows the same update semantics as one unsharded batch.
+    """
     params = envlib.make_params(config.env) if params is None else params
     bins = tuple(config.bins)
     ranges = jnp.asarray(config.obs_range, dtype=jnp.float32)  # (4,)
     n_envs = config.num_envs
+    if n_envs % num_shards:
+        raise ValueError(f"num_envs {n_envs} is not divisible by {num_shards} shards")
+    n_local = n_envs // num_shards
     epsilon_fn, alpha_fn = schedules(config)
     batch_discretize = jax.vmap(lambda o: discretize(o, bins, ranges))
+
+    def local(x: jax.Array) -> jax.Array:
+        """This shard's slice of a per-env array built for the whole batch."""
+        if axis_name is None:
+            return x
+        return x[jax.lax.axis_index(axis_name) * n_local + jnp.arange(n_local)]
+
+    def gather(x: jax.Array) -> jax.Array:
+        """Per-env values of every shard, in global env order."""
+        return x if axis_name is None else jax.lax.all_gather(x, axis_name, tiled=True)
+
+    def reduce(x: jax.Array) -> jax.Array:
+        return x if axis_name is None else jax.lax.psum(x, axis_name)
+
+    def env_params() -> envlib.EnvParams:
+        # Host (numpy) params become trace-time constants: the multi-process path needs it.
+        return jax.tree.map(jnp.asarray, params)
 
     def init(key: jax.Array) -> TrainState:
         k_env, k_train = jax.random.split(key)
         env_state = jax.vmap(envlib.reset, in_axes=(0, None))(
-            jax.random.split(k_env, n_envs), params
+            local(jax.random.split(k_env, n_envs)), env_params()
         )
         zero = jnp.zeros((), jnp.int32)
         return TrainState(
@@ -167,18 +198,28 @@ def make_train(config: TrainConfig, params: envlib.EnvParams | None = None) -> T
         alpha = alpha_fn(ts.env_steps, hyper)
         s = batch_discretize(ts.env_state.obs)  # (B,)
         actions = jax.vmap(select_action, in_axes=(0, 0, None))(
-            jax.random.split(k_act, n_envs), ts.q[s], eps
+            local(jax.random.split(k_act, n_envs)), ts.q[s], eps
         )  # (B,)
-        nxt = env_step(ts.env_state, actions, params)
+        nxt = env_step(ts.env_state, actions, env_params())
         s_next = batch_discretize(nxt.final_obs)  # (B,) pre-reset next state
         target = td_targets(ts.q, nxt.reward, s_next, nxt.terminated, hyper.gamma)
         q, count = td_update(
-            ts.q, s, actions, target, alpha, mask=~nxt.physics_fault, mode=config.batch_update
+            ts.q,
+            s,
+            actions,
+            target,
+            alpha,
+            mask=~nxt.physics_fault,
+            mode=config.batch_update,
+            reduce=reduce,
         )
         done = nxt.terminated | nxt.truncated  # (B,)
         returns = (nxt.episode_length - nxt.terminated.astype(jnp.int32)).astype(jnp.float32)
         returns = jnp.where(done, returns, 0.0)  # (B,)
-        recent, first = update_recent(ts.recent, ts.episodes, done, returns, config.solved_return)
+        all_done = gather(done)  # (B_global,)
+        recent, first = update_recent(
+            ts.recent, ts.episodes, all_done, gather(returns), config.solved_return
+        )
         newly = (first > 0) & ~ts.solved
         env_steps = ts.env_steps + n_envs
         ts = ts.replace(
@@ -188,12 +229,12 @@ def make_train(config: TrainConfig, params: envlib.EnvParams | None = None) -> T
             key=key,
             iteration=ts.iteration + 1,
             env_steps=env_steps,
-            episodes=ts.episodes + jnp.sum(done).astype(jnp.int32),
+            episodes=ts.episodes + jnp.sum(all_done).astype(jnp.int32),
             recent=recent,
             solved=ts.solved | newly,
             solved_at_episode=jnp.where(newly, first, ts.solved_at_episode),
             solved_at_step=jnp.where(newly, env_steps, ts.solved_at_step),
-            physics_faults=ts.physics_faults + jnp.sum(nxt.physics_fault).astype(jnp.int32),
+            physics_faults=ts.physics_faults + jnp.sum(gather(nxt.physics_fault)).astype(jnp.int32),
         )
         return ts, StepLog(done=done, returns=returns, epsilon=eps, alpha=alpha)
 

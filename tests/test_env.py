@@ -58,9 +58,9 @@ def test_rate_limit_never_exceeded(params1) -> None:
     np.testing.assert_allclose(
         np.asarray(controller.body_targets(b, big)), np.asarray(q), atol=5e-3
     )
-    for a in [1, 0, 0, 1]:
+    for a in [1, 0] * 20:
         q, b = cmd(q, b, jnp.int32(a), params1)
-        assert float(jnp.max(jnp.abs(q - controller.body_targets(b, params1)))) < 1e-3
+    assert float(jnp.max(jnp.abs(q - controller.body_targets(b, params1)))) < 1e-4
 
 
 def test_termination_exactly_at_thresholds(params1) -> None:

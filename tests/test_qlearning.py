@@ -62,13 +62,21 @@ def test_scatter_update_matches_hand_computed_with_duplicates() -> None:
     action = jnp.array([1, 1, 0, 0, 1])
     target = jnp.array([3.0, 5.0, 6.0, 2.0, 9.0])
     mask = jnp.array([True, True, True, True, False])
-    new, count = td_update(q, state, action, target, jnp.float32(0.5), mask)
+    new, count = td_update(q, state, action, target, jnp.float32(0.5), mask, mode="mean")
     want = np.array(q)
-    want[0, 1] = 1.0 + 0.5 * ((3.0 - 1.0) + (5.0 - 1.0)) / 2  # duplicates average
+    want[0, 1] = 1.0 + 0.5 * ((3.0 - 1.0) + (5.0 - 1.0)) / 2  # one step of the mean error
     want[1, 0] = 2.0 + 0.5 * (6.0 - 2.0)
     want[0, 0] = 0.0 + 0.5 * (2.0 - 0.0)
     np.testing.assert_allclose(np.asarray(new), want)  # masked (2, 1) untouched
     np.testing.assert_array_equal(np.asarray(count), [[1, 2], [1, 0], [0, 0]])
+    # Sequential: two hits move like two eq. 5 steps towards their mean target (4.0).
+    seq, _ = td_update(q, state, action, target, jnp.float32(0.5), mask, mode="sequential")
+    want[0, 1] = 1.0 + (1 - 0.5**2) * (4.0 - 1.0)
+    np.testing.assert_allclose(np.asarray(seq), want)
+    twice = 1.0 + 0.5 * (4.0 - 1.0)
+    assert float(seq[0, 1]) == pytest.approx(twice + 0.5 * (4.0 - twice))
+    with pytest.raises(ValueError, match="unknown batch update mode"):
+        td_update(q, state, action, target, jnp.float32(0.5), mode="max")
 
 
 def test_single_transition_is_paper_eq5() -> None:

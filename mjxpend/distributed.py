@@ -1,0 +1,150 @@
+"""Scale-out: the environment batch sharded over devices and processes, one Q-table.
+
+The trainer's per-shard functions (``make_train(..., axis_name="envs")``) run under
+``shard_map`` over a 1-D mesh of every device of every process: each shard steps its
+slice of the environments, the per-cell TD sums and counts are ``psum``-ed and the
+completed episodes ``all_gather``-ed, so every device holds the same table and the
+update is the one an unsharded batch of the same global size would make.
+
+Several processes (one CPU device each) join with ``jax.distributed`` over gloo::
+
+    python -m mjxpend.distributed --coordinator 127.0.0.1:12355 --num-processes 2 \\
+        --process-id 0 --robot model2 --num-envs 512 --total-steps 200000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from mjxpend.config import TrainConfig
+from mjxpend.env import EnvConfig, make_params
+from mjxpend.trainer import StepLog, TrainState, hyper_from_config, make_train
+
+AXIS = "envs"
+
+
+def specs(template: TrainState) -> TrainState:
+    """Partition specs: env states split over the axis, everything else replicated."""
+    specs_ = jax.tree.map(lambda _: P(), template)
+    return specs_.replace(env_state=jax.tree.map(lambda _: P(AXIS), template.env_state))
+
+
+def make_sharded(config: TrainConfig, mesh: Mesh):
+    """(init(seed), chunk(ts, hyper)) jitted over ``mesh``; seed is an int32 array."""
+    shards = mesh.devices.size
+    # Host (numpy) constants: a closed-over device array would be committed to one
+    # process's device, which multi-process jit refuses.
+    here = jax.local_devices()[0]
+    with jax.default_device(here):
+        params = jax.tree.map(np.asarray, make_params(config.env, device=here))
+    trainer = make_train(config, params=params, axis_name=AXIS, num_shards=shards)
+    # Axis primitives need the mesh, so take the state's structure from an unsharded twin.
+    twin = make_train(config, params=trainer.params)
+    ts_spec = specs(jax.eval_shape(twin.init, jax.random.key(0)))
+    log_spec = StepLog(done=P(None, AXIS), returns=P(None, AXIS), epsilon=P(), alpha=P())
+
+    def init(seed: jax.Array) -> TrainState:
+        return trainer.init(jax.random.key(seed))
+
+    # MJX's internal conds mix per-shard and replicated values; skip the vma type check.
+    init_fn = jax.jit(
+        jax.shard_map(init, mesh=mesh, in_specs=P(), out_specs=ts_spec, check_vma=False)
+    )
+    chunk_fn = jax.jit(
+        jax.shard_map(
+            trainer.chunk,
+            mesh=mesh,
+            in_specs=(ts_spec, jax.tree.map(lambda _: P(), hyper_from_config(config))),
+            out_specs=(ts_spec, log_spec),
+            check_vma=False,
+        ),
+        donate_argnums=0,
+    )
+    return init_fn, chunk_fn, trainer.params
+
+
+def replicated(mesh: Mesh, value: np.ndarray) -> jax.Array:
+    """A global array holding the same host value on every device of the mesh."""
+    value = np.asarray(value)
+    sharding = NamedSharding(mesh, P())
+    return jax.make_array_from_callback(value.shape, sharding, lambda _: value)
+
+
+def host(x: jax.Array) -> np.ndarray:
+    """This process's copy of a replicated global array."""
+    return np.asarray(x.addressable_data(0))
+
+
+def train_sharded(config: TrainConfig, mesh: Mesh) -> dict:
+    """Run ``config.num_chunks`` chunks sharded over ``mesh``; return final figures."""
+    init_fn, chunk_fn, _ = make_sharded(config, mesh)
+    hyper = jax.tree.map(lambda x: replicated(mesh, np.asarray(x)), hyper_from_config(config))
+    ts = init_fn(replicated(mesh, np.int32(config.seed)))
+    t0 = time.perf_counter()
+    for _ in range(config.num_chunks):
+        ts, _ = chunk_fn(ts, hyper)
+    jax.block_until_ready(ts.q)
+    wall = time.perf_counter() - t0
+    return {
+        "q": host(ts.q),
+        "episodes": int(host(ts.episodes)),
+        "env_steps": int(host(ts.env_steps)),
+        "solved": bool(host(ts.solved)),
+        "wall_s": wall,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Join a multi-process run (or run alone) and train one shared table."""
+    parser = argparse.ArgumentParser(prog="python -m mjxpend.distributed")
+    parser.add_argument("--coordinator", default=None, help="host:port of process 0")
+    parser.add_argument("--num-processes", type=int, default=1)
+    parser.add_argument("--process-id", type=int, default=0)
+    parser.add_argument("--robot", default=EnvConfig().robot)
+    parser.add_argument("--num-envs", type=int, default=TrainConfig().num_envs, help="global")
+    parser.add_argument("--total-steps", type=int, default=TrainConfig().total_steps)
+    parser.add_argument("--chunk-iters", type=int, default=TrainConfig().chunk_iters)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None, help="process 0 writes q (.npz)")
+    ns = parser.parse_args(argv)
+    if ns.num_processes > 1:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(
+            coordinator_address=ns.coordinator,
+            num_processes=ns.num_processes,
+            process_id=ns.process_id,
+            initialization_timeout=120,
+        )
+    devices = jax.devices()
+    if ns.num_envs % len(devices):
+        print(f"error: --num-envs must be divisible by {len(devices)} devices", file=sys.stderr)
+        return 2
+    config = TrainConfig(
+        env=EnvConfig(robot=ns.robot),
+        num_envs=ns.num_envs,
+        total_steps=ns.total_steps,
+        chunk_iters=ns.chunk_iters,
+        seed=ns.seed,
+    )
+    mesh = Mesh(np.array(devices), (AXIS,))
+    result = train_sharded(config, mesh)
+    if jax.process_index() == 0:
+        summary = {k: v for k, v in result.items() if k != "q"}
+        summary["devices"] = len(devices)
+        print(json.dumps(summary))
+        if ns.out is not None:
+            np.savez(ns.out, q=result["q"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
