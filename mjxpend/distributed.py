@@ -25,8 +25,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from mjxpend.config import TrainConfig
-from mjxpend.env import EnvConfig, make_params
+from mjxpend.cli import build_parser, config_from_args, fail
+from mjxpend.config import ConfigError, TrainConfig, validate
+from mjxpend.env import make_params
 from mjxpend.trainer import StepLog, TrainState, hyper_from_config, make_train
 
 AXIS = "envs"
@@ -105,44 +106,37 @@ def train_sharded(config: TrainConfig, mesh: Mesh) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """Join a multi-process run (or run alone) and train one shared table."""
-    parser = argparse.ArgumentParser(prog="python -m mjxpend.distributed")
+    parser = build_parser("python -m mjxpend.distributed", "Sharded training, one shared table.")
     parser.add_argument("--coordinator", default=None, help="host:port of process 0")
     parser.add_argument("--num-processes", type=int, default=1)
     parser.add_argument("--process-id", type=int, default=0)
-    parser.add_argument("--robot", default=EnvConfig().robot)
-    parser.add_argument("--num-envs", type=int, default=TrainConfig().num_envs, help="global")
-    parser.add_argument("--total-steps", type=int, default=TrainConfig().total_steps)
-    parser.add_argument("--chunk-iters", type=int, default=TrainConfig().chunk_iters)
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="process 0 writes q (.npz)")
     ns = parser.parse_args(argv)
-    if ns.num_processes > 1:
+    extra = {k: ns.__dict__.pop(k) for k in ("coordinator", "num_processes", "process_id", "out")}
+    ns_extra = argparse.Namespace(**extra)
+    try:
+        config = validate(config_from_args(ns))
+    except ConfigError as err:
+        fail(str(err))
+    if ns_extra.num_processes > 1:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
         jax.distributed.initialize(
-            coordinator_address=ns.coordinator,
-            num_processes=ns.num_processes,
-            process_id=ns.process_id,
+            coordinator_address=ns_extra.coordinator,
+            num_processes=ns_extra.num_processes,
+            process_id=ns_extra.process_id,
             initialization_timeout=120,
         )
     devices = jax.devices()
-    if ns.num_envs % len(devices):
-        print(f"error: --num-envs must be divisible by {len(devices)} devices", file=sys.stderr)
-        return 2
-    config = TrainConfig(
-        env=EnvConfig(robot=ns.robot),
-        num_envs=ns.num_envs,
-        total_steps=ns.total_steps,
-        chunk_iters=ns.chunk_iters,
-        seed=ns.seed,
-    )
+    if config.num_envs % len(devices):
+        fail(f"--num-envs {config.num_envs} must be divisible by {len(devices)} devices")
     mesh = Mesh(np.array(devices), (AXIS,))
     result = train_sharded(config, mesh)
     if jax.process_index() == 0:
         summary = {k: v for k, v in result.items() if k != "q"}
         summary["devices"] = len(devices)
         print(json.dumps(summary))
-        if ns.out is not None:
-            np.savez(ns.out, q=result["q"])
+        if ns_extra.out is not None:
+            np.savez(ns_extra.out, q=result["q"])
     return 0
 
 
