@@ -37,15 +37,29 @@ from mjxpend.robot import ROBOTS, RobotGeometry, UnknownRobotError, load_model, 
 class EnvConfig:
     """Task definition: robot, control period, action size, start distribution, limits."""
 
-    robot: str = "model2"
-    substeps: int = 1  # physics steps (5 ms each) per control step; see docs/learning.md
-    delta_mm: float = 0.5  # body increment per control step (0.1 m/s at 5 ms)
-    init_angle_deg: float = 0.5  # start tilt drawn from U(-a, a)
-    init_rate_deg: float = 2.0  # start pole rate drawn from U(-r, r) deg/s
-    angle_limit_deg: float = 4.1
-    x_limit_cm: float = 4.2
-    max_steps: int = 500
-    settle_s: float = 1.5  # native settling before the start pose is taken
+    robot: str = dataclasses.field(default="model2", metadata={"help": "model1 or model2"})
+    substeps: int = dataclasses.field(
+        default=1, metadata={"help": "5 ms physics steps per control step (docs/learning.md)"}
+    )
+    delta_mm: float = dataclasses.field(
+        default=0.5, metadata={"help": "body increment per control step [mm]"}
+    )
+    init_angle_deg: float = dataclasses.field(
+        default=0.5, metadata={"help": "start pole tilt drawn from U(-a, a) [deg]"}
+    )
+    init_rate_deg: float = dataclasses.field(
+        default=2.0, metadata={"help": "start pole rate drawn from U(-r, r) [deg/s]"}
+    )
+    angle_limit_deg: float = dataclasses.field(
+        default=4.1, metadata={"help": "episode ends at |c| >= this [deg]"}
+    )
+    x_limit_cm: float = dataclasses.field(
+        default=4.2, metadata={"help": "episode ends at |x| >= this [cm]"}
+    )
+    max_steps: int = dataclasses.field(default=500, metadata={"help": "truncation length"})
+    settle_s: float = dataclasses.field(
+        default=1.5, metadata={"help": "native settling before the start pose is taken [s]"}
+    )
 
     def __post_init__(self) -> None:
         if self.robot not in ROBOTS:
