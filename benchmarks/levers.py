@@ -42,8 +42,6 @@ LEVERS: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("solver iterations/ls_iterations", "1/1", {"iterations": 1, "ls_iterations": 1}),
     ("solver iterations/ls_iterations", "2/4", {"iterations": 2, "ls_iterations": 4}),
     ("solver iterations/ls_iterations", "4/8", {"iterations": 4, "ls_iterations": 8}),
-    ("timestep x substeps", "5 ms x 4", {"timestep": 0.005, "substeps": 4}),
-    ("timestep x substeps", "10 ms x 2", {"timestep": 0.010, "substeps": 2}),
     ("cone", "pyramidal", {"cone": "pyramidal"}),
     ("cone", "elliptic", {"cone": "elliptic"}),
     ("scan unroll (substeps)", "1", {"unroll": 1}),
@@ -290,7 +288,17 @@ def main(argv: list[str] | None = None) -> int:
     ref = native_obs(*shape, ref_settings, *timing)
     native_base = native_obs(*shape, base, *timing)
     wanted = [g.strip() for g in args.groups.split(",")] if args.groups else None
-    levers = [lv for lv in LEVERS if wanted is None or any(w in lv[0] for w in wanted)]
+    # Timestep levers keep the control period: the same period in half-size steps.
+    dt, n = base["timestep"], base["substeps"]
+    timestep_levers = tuple(
+        ("timestep x substeps", f"{d * 1e3:g} ms x {k}", {"timestep": d, "substeps": k})
+        for d, k in ((dt, n), (dt / 2, 2 * n))
+    )
+    levers = [
+        lv
+        for lv in (*LEVERS, *timestep_levers)
+        if wanted is None or any(w in lv[0] for w in wanted)
+    ]
 
     measured: dict[tuple, tuple[dict[str, Any], np.ndarray]] = {}
     rows = []
