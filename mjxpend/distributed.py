@@ -16,12 +16,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -89,7 +91,15 @@ def train_sharded(config: TrainConfig, mesh: Mesh) -> dict:
     """Run ``config.num_chunks`` chunks sharded over ``mesh``; return final figures."""
     init_fn, chunk_fn, _ = make_sharded(config, mesh)
     hyper = jax.tree.map(lambda x: replicated(mesh, np.asarray(x)), hyper_from_config(config))
-    ts = init_fn(replicated(mesh, np.int32(config.seed)))
+    seed = replicated(mesh, np.int32(config.seed))
+    # Compile everything before the first collective and meet at a barrier: gloo gives
+    # up when one process reaches a collective 30 s before the other (seen under load).
+    init_c = init_fn.lower(seed).compile()
+    chunk_c = chunk_fn.lower(init_c.out_info, hyper).compile()
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices("mjxpend compiled")
+    ts = init_c(seed)
+    chunk_fn = chunk_c
     t0 = time.perf_counter()
     for _ in range(config.num_chunks):
         ts, _ = chunk_fn(ts, hyper)
@@ -127,6 +137,15 @@ def main(argv: list[str] | None = None) -> int:
             initialization_timeout=120,
         )
     devices = jax.devices()
+    forced = jax.process_count() == 1 and len(devices) > 1 and devices[0].platform == "cpu"
+    if forced and not os.environ.get("MJXPEND_ALLOW_FORCED_DEVICES"):
+        # Measured: 256 envs of model2 over 2 forced host devices compiled, then hung
+        # (no CPU use) past a 300 s timeout; 16 envs happened to finish. Refuse, not hang.
+        fail(
+            "sharding over forced host CPU devices (--xla_force_host_platform_device_count) "
+            "hangs at run time with MJX; run one process per device instead "
+            "(--coordinator/--num-processes/--process-id)"
+        )
     if config.num_envs % len(devices):
         fail(f"--num-envs {config.num_envs} must be divisible by {len(devices)} devices")
     mesh = Mesh(np.array(devices), (AXIS,))

@@ -52,14 +52,12 @@ def test_two_processes_match_one_process(tmp_path) -> None:
     np.testing.assert_allclose(two, one, atol=1e-5)
 
 
-def test_forced_host_devices_match_one_device(tmp_path) -> None:
-    """shard_map over 2 forced CPU devices in one process equals the unsharded run."""
+def test_forced_host_devices_are_refused_not_hung(tmp_path) -> None:
+    """Forced host CPU devices hung at run time (256 envs): the CLI refuses them clearly."""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    forced = _run(["--num-envs", "16", "--out", str(tmp_path / "forced.npz")], env=env)
-    out, err = forced.communicate(timeout=300)
-    assert forced.returncode == 0, err[-2000:]
-    assert '"devices": 2' in out
-    single = _run(["--num-envs", "16", "--out", str(tmp_path / "one.npz")])
-    _, err = single.communicate(timeout=300)
-    assert single.returncode == 0, err[-2000:]
-    np.testing.assert_allclose(_q(tmp_path / "forced.npz"), _q(tmp_path / "one.npz"), atol=1e-5)
+    env.pop("MJXPEND_ALLOW_FORCED_DEVICES", None)
+    forced = _run(["--num-envs", "16"], env=env)
+    _, err = forced.communicate(timeout=120)
+    assert forced.returncode == 2
+    lines = [x for x in err.strip().splitlines() if x.startswith("error:")]
+    assert len(lines) == 1 and "forced host CPU devices" in lines[0]
