@@ -22,20 +22,7 @@ import numpy as np
 from mjxpend.config import TrainConfig
 from mjxpend.controller import nominal_feet, stand_targets
 from mjxpend.env import EnvConfig, settle
-from mjxpend.robot import load_model, read_geometry
-
-
-def leg_ik_np(p: np.ndarray, upper_len: float, lower_len: float) -> np.ndarray:
-    """Numpy port of ``mjxpend.robot.leg_ik``: joints (..., 3) for feet ``p`` (..., 3)."""
-    px, py, pz = p[..., 0], p[..., 1], p[..., 2]
-    ab = np.arctan2(py, -pz)
-    pz_plane = -np.sqrt(py**2 + pz**2)
-    reach2 = px**2 + pz_plane**2
-    cos_knee = (reach2 - upper_len**2 - lower_len**2) / (2 * upper_len * lower_len)
-    knee = -np.arccos(np.clip(cos_knee, -1.0, 1.0))
-    foot_angle = np.arctan2(-px, -pz_plane)
-    hip = foot_angle - np.arctan2(lower_len * np.sin(knee), upper_len + lower_len * np.cos(knee))
-    return np.stack([ab, hip, knee], axis=-1)
+from mjxpend.robot import leg_ik, load_model, read_geometry
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +86,7 @@ _FORWARD = np.array([1.0, 0.0, 0.0])
 
 def body_targets_np(b: float, k: PeerConsts) -> np.ndarray:
     """Numpy port of ``controller.body_targets``: joint targets (12,) for body shift ``b``."""
-    return leg_ik_np(k.foot_rel - _FORWARD * b, k.upper_len, k.lower_len).reshape(-1)
+    return leg_ik(k.foot_rel - _FORWARD * b, k.upper_len, k.lower_len, xp=np).reshape(-1)
 
 
 def command_np(

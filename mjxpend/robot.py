@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import jax.numpy as jnp
 import mujoco
@@ -118,18 +119,19 @@ def leg_fk(q: jnp.ndarray, upper_len: float, lower_len: float) -> jnp.ndarray:
     return jnp.stack([px, -jnp.sin(ab) * pz, jnp.cos(ab) * pz], axis=-1)
 
 
-def leg_ik(p: jnp.ndarray, upper_len: float, lower_len: float) -> jnp.ndarray:
+def leg_ik(p: jnp.ndarray, upper_len: float, lower_len: float, xp: Any = jnp) -> jnp.ndarray:
     """Joint angles (..., 3) that put the foot at ``p`` (..., 3) relative to its hip.
 
     The knee bends backwards (negative angle) on every leg; unreachable targets are
-    clipped to the leg's reach so the result is always finite.
+    clipped to the leg's reach so the result is always finite. ``xp=numpy`` runs the
+    same formulas on the host (the native benchmark peer).
     """
     px, py, pz = p[..., 0], p[..., 1], p[..., 2]
-    ab = jnp.arctan2(py, -pz)
-    pz_plane = -jnp.sqrt(py**2 + pz**2)
+    ab = xp.arctan2(py, -pz)
+    pz_plane = -xp.sqrt(py**2 + pz**2)
     reach2 = px**2 + pz_plane**2
     cos_knee = (reach2 - upper_len**2 - lower_len**2) / (2 * upper_len * lower_len)
-    knee = -jnp.arccos(jnp.clip(cos_knee, -1.0, 1.0))
-    foot_angle = jnp.arctan2(-px, -pz_plane)
-    hip = foot_angle - jnp.arctan2(lower_len * jnp.sin(knee), upper_len + lower_len * jnp.cos(knee))
-    return jnp.stack([ab, hip, knee], axis=-1)
+    knee = -xp.arccos(xp.clip(cos_knee, -1.0, 1.0))
+    foot_angle = xp.arctan2(-px, -pz_plane)
+    hip = foot_angle - xp.arctan2(lower_len * xp.sin(knee), upper_len + lower_len * xp.cos(knee))
+    return xp.stack([ab, hip, knee], axis=-1)
