@@ -2,8 +2,9 @@
 <mujoco>
   <compiler angle="radian" autolimits="true"/>
   <!-- Euler without eulerdamp compiles in seconds under MJX; implicitfast did not finish.
-       iterations=2 / ls_iterations=4 matched the default solver (see docs/physics.md). -->
-  <option timestep="0.005" integrator="Euler" iterations="2" ls_iterations="4">
+       One Newton iteration (one line-search step) gives the same trajectories as 2/4 and
+       4/8 to 0.001 mm over 3 s, and MJX runs a fixed count (see docs/physics.md). -->
+  <option timestep="0.005" integrator="Euler" iterations="1" ls_iterations="1">
     <flag eulerdamp="disable"/>
   </option>
   <default>

@@ -33,6 +33,7 @@ from mjxpend.robot import ROBOTS, load_model
 REF_ITERATIONS = 100
 REF_LS_ITERATIONS = 50  # MuJoCo's default
 REF_TIMESTEP = 0.001
+SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}
 CONES = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}
 OBS_UNITS = (("x_mm", 1e3), ("v_mm_s", 1e3), ("c_deg", 180 / math.pi), ("w_deg_s", 180 / math.pi))
 
@@ -42,6 +43,8 @@ LEVERS: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("solver iterations/ls_iterations", "1/1", {"iterations": 1, "ls_iterations": 1}),
     ("solver iterations/ls_iterations", "2/4", {"iterations": 2, "ls_iterations": 4}),
     ("solver iterations/ls_iterations", "4/8", {"iterations": 4, "ls_iterations": 8}),
+    ("solver", "Newton", {"solver": "newton"}),
+    ("solver", "CG", {"solver": "cg"}),
     ("cone", "pyramidal", {"cone": "pyramidal"}),
     ("cone", "elliptic", {"cone": "elliptic"}),
     ("scan unroll (substeps)", "1", {"unroll": 1}),
@@ -60,6 +63,7 @@ def baseline_settings(mj_model: mujoco.MjModel, env_config: EnvConfig) -> dict[s
         "timestep": float(mj_model.opt.timestep),
         "substeps": env_config.substeps,
         "cone": mujoco.mjtCone(mj_model.opt.cone).name.removeprefix("mjCONE_").lower(),
+        "solver": mujoco.mjtSolver(mj_model.opt.solver).name.removeprefix("mjSOL_").lower(),
         "unroll": 1,
         "donate": True,
     }
@@ -93,6 +97,7 @@ def native_obs(
     m.opt.ls_iterations = settings["ls_iterations"]
     m.opt.timestep = settings["timestep"]
     m.opt.cone = CONES[settings["cone"]]
+    m.opt.solver = SOLVERS[settings["solver"]]
     per_ctrl = round(control_dt / settings["timestep"])
     n_ctrl = round(seconds / control_dt)
     ctrl_seq = control_sequence(consts, settings["timestep"], n_ctrl * per_ctrl, amp_m, freq_hz)
@@ -135,6 +140,7 @@ def measure(
     m.opt.ls_iterations = settings["ls_iterations"]
     m.opt.timestep = settings["timestep"]
     m.opt.cone = CONES[settings["cone"]]
+    m.opt.solver = SOLVERS[settings["solver"]]
     mx = mjx.put_model(m)
     substeps, dt = settings["substeps"], settings["timestep"]
     n_ctrl = round(seconds / (dt * substeps))

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import select
 import shlex
 import subprocess
 import sys
@@ -63,8 +64,8 @@ def _compile(fn: Any, *args: Any) -> tuple[Any, float, float]:
     return compiled, t1 - t0, time.perf_counter() - t1
 
 
-def bench_mjx_physics(params: EnvParams, n: int, steps: int, repeats: int) -> dict[str, Any]:
-    """Raw ``mjx.step`` over ``steps`` control periods for ``n`` envs (fixed stand ctrl)."""
+def physics_program(params: EnvParams, n: int, steps: int) -> tuple[Any, Any, float, float]:
+    """(compiled, start data, lower s, compile s) of ``steps`` control periods of ``mjx.step``."""
     n_phys = steps * params.substeps
     batched = jax.vmap(mjx.step, in_axes=(None, 0))
 
@@ -74,6 +75,13 @@ def bench_mjx_physics(params: EnvParams, n: int, steps: int, repeats: int) -> di
     keys = jax.random.split(jax.random.key(0), n)
     data = jax.vmap(envlib.reset, in_axes=(0, None))(keys, params).data
     compiled, lower_s, compile_s = _compile(jax.jit(run, donate_argnums=0), data)
+    return compiled, data, lower_s, compile_s
+
+
+def bench_mjx_physics(params: EnvParams, n: int, steps: int, repeats: int) -> dict[str, Any]:
+    """Raw ``mjx.step`` over ``steps`` control periods for ``n`` envs (fixed stand ctrl)."""
+    n_phys = steps * params.substeps
+    compiled, data, lower_s, compile_s = physics_program(params, n, steps)
     times, _ = _timed_loop(compiled, data, repeats)
     t = common.median(times)
     return {
@@ -84,6 +92,65 @@ def bench_mjx_physics(params: EnvParams, n: int, steps: int, repeats: int) -> di
         "lower_s": lower_s,
         "compile_s": compile_s,
     }
+
+
+def bench_mjx_processes(
+    robot: str, n: int, steps: int, repeats: int, procs: int, timeout: float
+) -> dict[str, Any] | None:
+    """``mjx.step`` on ``n`` envs split over ``procs`` processes, one pinned per core.
+
+    XLA runs this program on one core, and two executions in one process (threads or
+    forced host devices) deadlocked here, so the second core is only reachable from a
+    second process. Each worker compiles its share, reports ready, and all start their
+    timed calls together; throughput is all their steps over the union of their timed
+    windows. None if ``n`` does not split evenly.
+    """
+    if procs < 2 or n % procs:
+        return None
+    cmd = [sys.executable, str(HERE / "physics_worker.py"), f"--robot={robot}"]
+    cmd += [f"--num-envs={n // procs}", f"--steps={steps}", f"--repeats={repeats}"]
+    workers = [
+        subprocess.Popen(
+            [*cmd, f"--core={i}"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            cwd=HERE,
+        )
+        for i in range(procs)
+    ]
+    try:
+        for w in workers:  # each prints "ready" after compile + warm-up
+            line = _readline(w, timeout)
+            if line.strip() != "ready":
+                raise RuntimeError(f"physics worker did not get ready: {line!r}")
+        for w in workers:
+            w.stdin.write("go\n")
+            w.stdin.flush()
+        reports = [json.loads(_readline(w, timeout)) for w in workers]
+    finally:
+        for w in workers:
+            w.kill() if w.poll() is None else None
+            w.wait()
+    window = max(r["end"] for r in reports) - min(r["start"] for r in reports)
+    total = sum(r["physics_steps"] for r in reports)
+    return {
+        "num_envs": n,
+        "processes": procs,
+        "physics_steps_per_s": total / window,
+        "control_steps_per_s": total / window / (reports[0]["physics_steps_per_control"]),
+        "window_s": window,
+        "per_process_physics_steps_per_s": [r["physics_steps_per_s"] for r in reports],
+        "compile_s": [r["compile_s"] for r in reports],
+    }
+
+
+def _readline(proc: subprocess.Popen, timeout: float) -> str:
+    """One stdout line of ``proc`` within ``timeout`` seconds (an MJX hang must not stall)."""
+    ready, _, _ = select.select([proc.stdout], [], [], timeout)
+    if not ready:
+        raise TimeoutError(f"physics worker silent for {timeout:.0f} s")
+    return proc.stdout.readline()
 
 
 def bench_mjx_control(params: EnvParams, n: int, steps: int, repeats: int) -> dict[str, Any]:
@@ -287,12 +354,16 @@ def ratios(result: dict[str, Any], ref_n: int) -> dict[str, Any]:
         phys = _by_n(result["mjx_physics"], n)
         ctrl = _by_n(result["mjx_control"], n)
         roll = _by_n(result["rollout"], n)
+        procs = _by_n(result.get("mjx_physics_procs", []), n)
         per_n.append(
             {
                 "num_envs": n,
                 "train_vs_native_peer": train["control_steps_per_s"] / native,
                 "mjx_control_vs_native_peer": ctrl["control_steps_per_s"] / native,
                 "mjx_vs_rollout": phys["physics_steps_per_s"] / roll["physics_steps_per_s"],
+                "mjx_procs_vs_rollout": None
+                if procs is None
+                else procs["physics_steps_per_s"] / roll["physics_steps_per_s"],
             }
         )
     ref = _by_n(per_n, ref_n)
@@ -301,6 +372,7 @@ def ratios(result: dict[str, Any], ref_n: int) -> dict[str, Any]:
         "ratio_num_envs": ref_n,
         "ratio_train_vs_native_peer": ref["train_vs_native_peer"],
         "ratio_mjx_vs_rollout": ref["mjx_vs_rollout"],
+        "ratio_mjx_procs_vs_rollout": ref["mjx_procs_vs_rollout"],
     }
 
 
@@ -312,26 +384,31 @@ def to_markdown(result: dict[str, Any]) -> str:
         phys, ctrl = _by_n(result["mjx_physics"], n), _by_n(result["mjx_control"], n)
         train, roll = _by_n(result["train"], n), _by_n(result["rollout"], n)
         ratio = _by_n(result["ratios"]["per_num_envs"], n)
+        procs = _by_n(result.get("mjx_physics_procs", []), n)
         rows.append(
             [
                 str(n),
                 common.fmt(phys["physics_steps_per_s"]),
+                common.fmt(None if procs is None else procs["physics_steps_per_s"]),
                 common.fmt(roll["physics_steps_per_s"]),
                 common.fmt(ctrl["control_steps_per_s"]),
                 common.fmt(train["control_steps_per_s"]),
                 common.fmt(ratio["train_vs_native_peer"], 2),
                 common.fmt(ratio["mjx_vs_rollout"], 2),
+                common.fmt(ratio["mjx_procs_vs_rollout"], 2),
                 common.fmt(train["compile_s"], 1),
             ]
         )
     header = [
         "num envs",
         "MJX physics steps/s",
+        f"MJX physics, {s['procs']} processes",
         f"rollout ({s['rollout_threads']} thr) physics steps/s",
         "MJX env control steps/s",
         "train control steps/s",
         "train / native peer",
         "MJX / rollout",
+        f"MJX {s['procs']} proc / rollout",
         "train compile s",
     ]
     native = result["native_peer"]
@@ -354,7 +431,9 @@ def to_markdown(result: dict[str, Any]) -> str:
         f"**ratio_train_vs_native_peer** ({result['ratio_num_envs']} envs): "
         f"{result['ratio_train_vs_native_peer']:.2f}  ",
         f"**ratio_mjx_vs_rollout** ({result['ratio_num_envs']} envs): "
-        f"{result['ratio_mjx_vs_rollout']:.2f}",
+        f"{result['ratio_mjx_vs_rollout']:.2f}  ",
+        f"**ratio_mjx_procs_vs_rollout** ({result['ratio_num_envs']} envs, "
+        f"{s['procs']} processes): {common.fmt(result['ratio_mjx_procs_vs_rollout'], 2)}",
     ]
     if fs:
         fs_rows = [
@@ -411,6 +490,12 @@ def plot(result: dict[str, Any], path: str) -> None:
     # (label, rows, marker style, colour); one colour per engine across both panels.
     series_p = [
         ("MJX mjx.step", result["mjx_physics"], "o-", "C0"),
+        (
+            f"MJX mjx.step, {result['settings']['procs']} processes",
+            result.get("mjx_physics_procs", []),
+            "o--",
+            "C4",
+        ),
         ("MJX env.step", result["mjx_control"], "s-", "C1"),
         (f"mujoco.rollout ({thr} thr)", result["rollout"], "^-", "C2"),
     ]
@@ -420,8 +505,10 @@ def plot(result: dict[str, Any], path: str) -> None:
     ]
     for ax, series, unit in ((ax_p, series_p, "physics"), (ax_c, series_c, "control")):
         for label, rows, style, colour in series:
-            ys = [_by_n(rows, n)[f"{unit}_steps_per_s"] for n in ns]
-            ax.plot(ns, ys, style, color=colour, label=label)
+            pts = [(n, _by_n(rows, n)) for n in ns]
+            pts = [(n, row[f"{unit}_steps_per_s"]) for n, row in pts if row is not None]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), style, color=colour, label=label)
     native = result["native_peer"]
     ax_p.axhline(native["physics_steps_per_s"], ls="--", c="k", label="native peer (1 env)")
     ax_c.axhline(native["control_steps_per_s"], ls="--", c="k", label="native peer (1 env)")
@@ -451,8 +538,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="control steps per timed call, also the training chunk_iters (default %(default)s)",
     )
     p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")
-    p.add_argument("--native-steps", type=int, default=2000, help="control steps per native call")
+    p.add_argument("--native-steps", type=int, default=10_000, help="control steps per native call")
     p.add_argument("--rollout-threads", type=int, default=2)
+    p.add_argument(
+        "--procs",
+        type=int,
+        default=len(os.sched_getaffinity(0)),
+        help="processes (one per core) of the multi-process MJX figure; < 2 skips it",
+    )
+    p.add_argument("--worker-timeout", type=float, default=600.0)
     p.add_argument(
         "--ratio-num-envs",
         type=int,
@@ -500,6 +594,7 @@ def main(argv: list[str] | None = None) -> int:
             "repeats": args.repeats,
             "native_steps": args.native_steps,
             "rollout_threads": args.rollout_threads,
+            "procs": args.procs,
             "substeps": env_config.substeps,
             "timestep_s": float(opt.timestep),
             "solver": mujoco.mjtSolver(opt.solver).name,
@@ -517,8 +612,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[{time.perf_counter() - t_total:7.1f}s] {msg}", file=sys.stderr, flush=True)
 
     log("native peer")
-    result["native_peer"] = bench_native_peer(env_config, args.native_steps, args.repeats)
-    for key in ("mjx_physics", "mjx_control", "train", "rollout"):
+    native_runs = [bench_native_peer(env_config, args.native_steps, args.repeats)]
+    for key in ("mjx_physics", "mjx_physics_procs", "mjx_control", "train", "rollout"):
         result[key] = []
     for n in ns:
         log(f"{n} envs: rollout")
@@ -527,10 +622,24 @@ def main(argv: list[str] | None = None) -> int:
         )
         log(f"{n} envs: MJX physics")
         result["mjx_physics"].append(bench_mjx_physics(params, n, args.steps, args.repeats))
+        if args.procs >= 2 and n % args.procs == 0:
+            log(f"{n} envs: MJX physics, {args.procs} processes")
+            result["mjx_physics_procs"].append(
+                bench_mjx_processes(
+                    args.robot, n, args.steps, args.repeats, args.procs, args.worker_timeout
+                )
+            )
         log(f"{n} envs: MJX control")
         result["mjx_control"].append(bench_mjx_control(params, n, args.steps, args.repeats))
         log(f"{n} envs: training step")
         result["train"].append(bench_train(params, env_config, n, args.steps, args.repeats))
+    log("native peer again")
+    native_runs.append(bench_native_peer(env_config, args.native_steps, args.repeats))
+    # Measured before and after the MJX figures; the ratios use the faster peer, so
+    # machine noise can only make MJX look worse.
+    result["native_peer"] = max(native_runs, key=lambda r: r["control_steps_per_s"]) | {
+        "runs_control_steps_per_s": [r["control_steps_per_s"] for r in native_runs]
+    }
     ref_train = _by_n(result["train"], ref_n)
     result["compile"] = {
         "num_envs": ref_n,
@@ -555,6 +664,7 @@ def main(argv: list[str] | None = None) -> int:
     result["ratio_num_envs"] = r["ratio_num_envs"]
     result["ratio_train_vs_native_peer"] = r["ratio_train_vs_native_peer"]
     result["ratio_mjx_vs_rollout"] = r["ratio_mjx_vs_rollout"]
+    result["ratio_mjx_procs_vs_rollout"] = r["ratio_mjx_procs_vs_rollout"]
     result["machine"]["loadavg_end"] = list(os.getloadavg())
     result["total_wall_s"] = time.perf_counter() - t_total
 
@@ -567,7 +677,9 @@ def main(argv: list[str] | None = None) -> int:
         plot(result, args.plot)
     log(
         f"ratio_train_vs_native_peer={result['ratio_train_vs_native_peer']:.2f} "
-        f"ratio_mjx_vs_rollout={result['ratio_mjx_vs_rollout']:.2f} ({ref_n} envs)"
+        f"ratio_mjx_vs_rollout={result['ratio_mjx_vs_rollout']:.2f} "
+        f"ratio_mjx_procs_vs_rollout={common.fmt(result['ratio_mjx_procs_vs_rollout'], 2)} "
+        f"({ref_n} envs)"
     )
     return 0
 

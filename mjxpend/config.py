@@ -12,6 +12,7 @@ import typing
 from typing import Any
 
 from mjxpend.env import EnvConfig
+from mjxpend.qlearning import TD_OPERATORS
 from mjxpend.robot import ROBOTS
 
 # Paper section 4 (Table 2 and 4.2): minimum exploration and learning rates per robot.
@@ -65,6 +66,13 @@ class TrainConfig:
     batch_update: str = _help(
         "duplicate (s, a) hits in one batched step: sequential (1-(1-alpha)^n) or mean",
         default="sequential",
+    )
+    td_operator: str = _help(
+        f"TD target: {', '.join(TD_OPERATORS)} (max = paper eq. 5; others: docs/learning.md)",
+        default="max",
+    )
+    al_beta: float = _help(
+        "advantage-learning beta (only with --td-operator advantage)", default=0.9
     )
     q_init: float = _help(
         "initial value of every Q-table entry (100 = 1/(1-gamma): optimistic)", default=100.0
@@ -132,6 +140,11 @@ def validate(config: TrainConfig) -> TrainConfig:
             config.batch_update in BATCH_UPDATES,
             f"--batch-update must be one of {', '.join(BATCH_UPDATES)}",
         ),
+        (
+            config.td_operator in TD_OPERATORS,
+            f"--td-operator must be one of {', '.join(TD_OPERATORS)}",
+        ),
+        (0.0 <= config.al_beta < 1.0, f"--al-beta must be in [0, 1), got {config.al_beta}"),
         (config.schedule in SCHEDULES, f"--schedule must be one of {', '.join(SCHEDULES)}"),
         (len(config.bins) == 4, f"--bins needs 4 values (x,v,c,w), got {len(config.bins)}"),
         (all(b > 0 for b in config.bins), f"--bins must all be positive, got {config.bins}"),

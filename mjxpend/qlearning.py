@@ -38,20 +38,40 @@ def select_action(key: jax.Array, q_row: jax.Array, epsilon: jax.Array) -> jax.A
     return jnp.where(explore, random_action, jnp.argmax(q_row)).astype(jnp.int32)
 
 
+TD_OPERATORS: tuple[str, ...] = ("max", "consistent", "advantage")
+
+
 def td_targets(
     q: jax.Array,
     reward: jax.Array,
     next_state: jax.Array,
     terminated: jax.Array,
     gamma: jax.Array,
+    state: jax.Array | None = None,
+    action: jax.Array | None = None,
+    operator: str = "max",
+    beta: float = 0.0,
 ) -> jax.Array:
     """TD targets (B,): ``r + gamma * max_a Q(s', a)``, no bootstrap after termination.
 
     Truncated transitions bootstrap: the episode was cut by the time limit, not ended
     by the dynamics. ``next_state`` indexes the observation before auto-reset.
+    Research operators (Bellemare et al. 2016, "Increasing the action gap"), both
+    needing ``state`` and ``action``: ``consistent`` bootstraps a transition that stays
+    in its own cell from ``Q(s, a)`` instead of the max; ``advantage`` subtracts
+    ``beta * (max_b Q(s, b) - Q(s, a))`` from the target (advantage learning).
     """
+    if operator not in TD_OPERATORS:
+        raise ValueError(f"unknown TD operator {operator!r}; valid: {', '.join(TD_OPERATORS)}")
+    if operator != "max" and (state is None or action is None):
+        raise ValueError(f"the {operator} operator needs state and action")
     bootstrap = jnp.max(q[next_state], axis=-1)  # (B,)
-    return reward + gamma * jnp.where(terminated, 0.0, bootstrap)
+    if operator == "consistent":
+        bootstrap = jnp.where(next_state == state, q[state, action], bootstrap)  # (B,)
+    target = reward + gamma * jnp.where(terminated, 0.0, bootstrap)  # (B,)
+    if operator == "advantage":
+        target = target - beta * (jnp.max(q[state], axis=-1) - q[state, action])  # (B,)
+    return target
 
 
 def td_update(

@@ -202,7 +202,17 @@ def make_train(
         )  # (B,)
         nxt = env_step(ts.env_state, actions, env_params())
         s_next = batch_discretize(nxt.final_obs)  # (B,) pre-reset next state
-        target = td_targets(ts.q, nxt.reward, s_next, nxt.terminated, hyper.gamma)
+        target = td_targets(
+            ts.q,
+            nxt.reward,
+            s_next,
+            nxt.terminated,
+            hyper.gamma,
+            state=s,
+            action=actions,
+            operator=config.td_operator,
+            beta=config.al_beta,
+        )
         q, count = td_update(
             ts.q,
             s,

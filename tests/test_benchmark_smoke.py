@@ -25,7 +25,7 @@ from mjxpend.trainer import hyper_from_config, schedules
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "benchmarks"
-SMOKE_TIMEOUT_S = 90
+SMOKE_TIMEOUT_S = 150
 # Unoptimised XLA compiles several times faster; the smoke run checks plumbing, not speed.
 SMOKE_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
@@ -57,6 +57,7 @@ def test_sps_smoke(tmp_path: Path) -> None:
         "--steps=2",
         "--repeats=1",
         "--native-steps=20",
+        "--procs=2",
         # Time-to-first-step needs three more fresh compiles: too slow for this budget.
         "--no-first-step",
         f"--json={out}",
@@ -92,7 +93,13 @@ def test_sps_smoke(tmp_path: Path) -> None:
     for engine in ("mjx_physics", "mjx_control", "train"):
         assert _positive(result[engine][0]["compile_s"]), engine
     assert result["rollout"][0]["threads"] == 2
+    (procs,) = result["mjx_physics_procs"]  # 2 envs over 2 pinned worker processes
+    assert procs["processes"] == 2 and procs["num_envs"] == 2
+    assert _positive(procs["physics_steps_per_s"]) and _positive(procs["window_s"])
+    assert _positive(result["ratio_mjx_procs_vs_rollout"])
     assert _positive(result["native_peer"]["control_steps_per_s"])
+    runs = result["native_peer"]["runs_control_steps_per_s"]
+    assert len(runs) == 2 and result["native_peer"]["control_steps_per_s"] == max(runs)
     assert _positive(result["compile"]["train_compile_s"])
     (ratio,) = result["ratios"]["per_num_envs"]
     assert all(_positive(ratio[k]) for k in ("train_vs_native_peer", "mjx_vs_rollout"))
@@ -152,3 +159,40 @@ def test_native_peer_matches_jax(params1: envlib.EnvParams) -> None:
     assert learner.env_steps == 300
     assert learner.episodes > 0
     assert int(learner.visits.sum()) == 300 - learner.physics_faults
+
+
+@pytest.mark.timeout(SMOKE_TIMEOUT_S + 30)
+def test_greedy_probe_smoke(tmp_path: Path) -> None:
+    """greedy_probe.py trains a tiny run and records greedy success in [0, 1] per evaluation."""
+    out = tmp_path / "probe.json"
+    cmd = [
+        "timeout",
+        str(SMOKE_TIMEOUT_S),
+        sys.executable,
+        str(BENCH / "greedy_probe.py"),
+        "--robot=model2",
+        "--num-envs=2",
+        "--chunk-iters=5",
+        "--total-steps=20",
+        "--max-steps=10",
+        "--eval-every=1",
+        "--eval-episodes=2",
+        f"--json={out}",
+    ]
+    flags = " ".join([os.environ.get("XLA_FLAGS", ""), SMOKE_XLA_FLAGS]).strip()
+    proc = subprocess.run(
+        cmd,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=os.environ | {"XLA_FLAGS": flags},
+        timeout=SMOKE_TIMEOUT_S + 15,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    records = json.loads(out.read_text())["records"]
+    assert [r["env_steps"] for r in records] == [10, 20]  # 2 chunks of 5 steps x 2 envs
+    for rec in records:
+        assert 0.0 <= rec["greedy_success_rate"] <= 1.0
+        assert 1 <= rec["greedy_mean_length"] <= 10
+    assert "final greedy" in proc.stdout

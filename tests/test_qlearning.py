@@ -55,6 +55,23 @@ def test_td_targets_terminated_vs_truncated() -> None:
     np.testing.assert_allclose(np.asarray(target), [1.0, 1.0 + 0.9 * 5.0])
 
 
+def test_action_gap_operators_hand_computed() -> None:
+    """consistent bootstraps self-transitions from Q(s, a); advantage subtracts the gap."""
+    q = jnp.array([[1.0, 3.0], [5.0, 2.0]])
+    state, action = jnp.array([0, 0, 1]), jnp.array([0, 1, 1])
+    nxt = jnp.array([0, 1, 1])
+    reward, terminated, gamma = jnp.ones(3), jnp.array([False, False, True]), 0.9
+    cons = td_targets(q, reward, nxt, terminated, gamma, state, action, "consistent")
+    # Row 0 stays in cell 0: Q(0, 0) = 1 instead of max 3; row 1 leaves: max Q(1) = 5.
+    np.testing.assert_allclose(np.asarray(cons), [1.0 + 0.9 * 1.0, 1.0 + 0.9 * 5.0, 1.0])
+    adv = td_targets(q, reward, nxt, terminated, gamma, state, action, "advantage", 0.5)
+    # Gaps max_b Q(s, b) - Q(s, a): 2, 0, 3.
+    want = [1.0 + 0.9 * 3.0 - 0.5 * 2.0, 1.0 + 0.9 * 5.0, 1.0 - 0.5 * 3.0]
+    np.testing.assert_allclose(np.asarray(adv), want, rtol=1e-6)
+    with pytest.raises(ValueError, match="needs state and action"):
+        td_targets(q, reward, nxt, terminated, gamma, operator="consistent")
+
+
 def test_scatter_update_matches_hand_computed_with_duplicates() -> None:
     """Cells hit several times move by alpha times the mean TD error of their hits."""
     q = jnp.array([[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]])
