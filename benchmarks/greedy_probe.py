@@ -30,8 +30,10 @@ from mjxpend.trainer import hyper_from_config, make_train
 EVAL_SEED_OFFSET = 10_007
 
 
-def probe(config: TrainConfig, eval_every: int, episodes: int) -> list[dict[str, Any]]:
-    """Train ``config`` and return one record per greedy evaluation."""
+def probe(
+    config: TrainConfig, eval_every: int, episodes: int, q0: jax.Array | None = None
+) -> list[dict[str, Any]]:
+    """Train ``config`` (from table ``q0`` if given) and return one record per evaluation."""
     trainer = make_train(config)
     hyper = hyper_from_config(config)
     bins, ranges = tuple(config.bins), jnp.asarray(config.obs_range)
@@ -46,6 +48,8 @@ def probe(config: TrainConfig, eval_every: int, episodes: int) -> list[dict[str,
     evaluate = jax.jit(greedy_lengths)  # q is an argument: one compile for every call
     chunk = jax.jit(trainer.chunk, donate_argnums=0)
     ts = jax.jit(trainer.init)(jax.random.key(config.seed))
+    if q0 is not None:
+        ts = ts.replace(q=jnp.array(q0, dtype=ts.q.dtype))  # a fresh buffer: chunk donates
     records: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     for i in range(1, config.num_chunks + 1):
