@@ -6,7 +6,7 @@ Takes every ``train.py`` flag (same generated parser) plus ``--eval-every`` and
 evaluation and, with ``--json``, writes all of them; the numbers in
 ``docs/learning.md`` ("What is still missing") come from it, e.g.
 
-python benchmarks/greedy_probe.py --robot model2 --alpha-min 0.02 --total-steps 1500000
+python benchmarks/greedy_probe.py --robot model2 --alpha-min 0.02 --total-steps 1500000 --n-step 1
 """
 
 from __future__ import annotations

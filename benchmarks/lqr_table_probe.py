@@ -9,7 +9,7 @@ table every few chunks (``greedy_probe.probe``). Prints the table's greedy succe
 the learning curve; ``docs/learning.md`` reports one run of
 
 python benchmarks/lqr_table_probe.py --robot model2 --alpha-min 0.02 --eps-decay-steps 1 \\
-    --alpha-decay-steps 1 --total-steps 2000000 --no-stop-when-solved
+    --alpha-decay-steps 1 --total-steps 2000000 --no-stop-when-solved --n-step 1
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ SCHEDULES: tuple[str, ...] = ("linear", "exponential", "cosine")
 BATCH_UPDATES: tuple[str, ...] = ("sequential", "mean")
 MAX_NUM_ENVS = 65_536
 MAX_TABLE_BYTES = 4 * 2**30
+MAX_N_STEP = 1000
 # Fields a resumed run may change: the budget and where/how it is saved.
 RESUMABLE_FIELDS: frozenset[str] = frozenset(
     {"total_steps", "stop_when_solved", "ckpt_dir", "keep_checkpoints", "resume", "ckpt_every"}
@@ -70,6 +71,9 @@ class TrainConfig:
     td_operator: str = _help(
         f"TD target: {', '.join(TD_OPERATORS)} (max = paper eq. 5; others: docs/learning.md)",
         default="max",
+    )
+    n_step: int = _help(
+        "TD target over this many steps (1 = paper eq. 5; see docs/learning.md)", default=10
     )
     al_beta: float = _help(
         "advantage-learning beta (only with --td-operator advantage)", default=0.9
@@ -143,6 +147,14 @@ def validate(config: TrainConfig) -> TrainConfig:
         (
             config.td_operator in TD_OPERATORS,
             f"--td-operator must be one of {', '.join(TD_OPERATORS)}",
+        ),
+        (
+            0 < config.n_step <= MAX_N_STEP,
+            f"--n-step must be in 1..{MAX_N_STEP}, got {config.n_step}",
+        ),
+        (
+            config.n_step == 1 or config.td_operator == "max",
+            f"--td-operator {config.td_operator} needs --n-step 1",
         ),
         (0.0 <= config.al_beta < 1.0, f"--al-beta must be in [0, 1), got {config.al_beta}"),
         (config.schedule in SCHEDULES, f"--schedule must be one of {', '.join(SCHEDULES)}"),

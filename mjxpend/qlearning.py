@@ -74,6 +74,37 @@ def td_targets(
     return target
 
 
+def nstep_targets(
+    q: jax.Array,
+    reward: jax.Array,
+    terminated: jax.Array,
+    done: jax.Array,
+    next_state: jax.Array,
+    gamma: jax.Array,
+) -> jax.Array:
+    """n-step TD targets (B,) for the oldest of ``n`` consecutive transitions per env.
+
+    Inputs are (n, B), oldest first. The return sums ``gamma^k r_k`` up to the first
+    episode end inside the window; it bootstraps with ``gamma^(k+1) max Q`` of that
+    step's pre-reset next state when the end is a truncation (or the window is full
+    and nothing ended), and not at all after a termination. Uncorrected for
+    exploratory actions inside the window (as Peng's Q(lambda)); ``n = 1`` is
+    ``td_targets``.
+    """
+    n, b = reward.shape
+    ended = done.astype(q.dtype)  # (n, B)
+    # alive[k]: no end among steps 0..k-1, so step k still belongs to the episode.
+    alive = jnp.cumprod(jnp.concatenate([jnp.ones((1, b), q.dtype), 1.0 - ended[:-1]]), axis=0)
+    powers = gamma ** jnp.arange(n, dtype=q.dtype)[:, None]  # (n, 1)
+    partial = jnp.sum(powers * reward * alive, axis=0)  # (B,)
+    first_end = done & (alive > 0)  # (n, B), at most one True per column
+    last = jnp.where(jnp.any(first_end, axis=0), jnp.argmax(first_end, axis=0), n - 1)  # (B,)
+    cols = jnp.arange(b)
+    bootstrap = jnp.max(q[next_state[last, cols]], axis=-1) * gamma ** (last + 1)  # (B,)
+    no_bootstrap = terminated[last, cols] & first_end[last, cols]
+    return partial + jnp.where(no_bootstrap, 0.0, bootstrap)
+
+
 def td_update(
     q: jax.Array,
     state: jax.Array,

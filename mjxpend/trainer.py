@@ -17,7 +17,7 @@ from flax import struct
 
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig
-from mjxpend.qlearning import discretize, select_action, td_targets, td_update
+from mjxpend.qlearning import discretize, nstep_targets, select_action, td_targets, td_update
 
 
 @struct.dataclass
@@ -27,6 +27,30 @@ class Hyper:
     eps_min: jax.Array
     alpha_min: jax.Array
     gamma: jax.Array
+
+
+@struct.dataclass
+class History:
+    """The last ``n_step`` transitions of every env (n-step targets), oldest first."""
+
+    state: jax.Array  # (n, B) int32 cell
+    action: jax.Array  # (n, B) int32
+    reward: jax.Array  # (n, B)
+    terminated: jax.Array  # (n, B) bool
+    done: jax.Array  # (n, B) bool, terminated or truncated
+    next_state: jax.Array  # (n, B) int32 cell of the pre-reset next observation
+    fault: jax.Array  # (n, B) bool physics fault
+
+    @classmethod
+    def empty(cls, n: int, b: int) -> History:
+        """An all-zero window; the trainer skips updates until it is full."""
+        ints, flags = jnp.zeros((n, b), jnp.int32), jnp.zeros((n, b), bool)
+        return cls(ints, ints, jnp.zeros((n, b), jnp.float32), flags, flags, ints, flags)
+
+    def push(self, *new: jax.Array) -> History:
+        """Drop the oldest transition and append ``new`` (fields in declaration order)."""
+        old = [getattr(self, f.name) for f in dataclasses.fields(self)]
+        return History(*(jnp.concatenate([o[1:], x[None]]) for o, x in zip(old, new, strict=True)))
 
 
 @struct.dataclass
@@ -45,6 +69,7 @@ class TrainState:
     solved_at_episode: jax.Array  # () int32, -1 until solved
     solved_at_step: jax.Array  # () int32 env steps when solved, -1 until solved
     physics_faults: jax.Array  # () int32
+    history: History | None = None  # only with n_step > 1
 
 
 @struct.dataclass
@@ -190,6 +215,7 @@ def make_train(
             solved_at_episode=zero - 1,
             solved_at_step=zero - 1,
             physics_faults=zero,
+            history=History.empty(config.n_step, n_local) if config.n_step > 1 else None,
         )
 
     def iteration(ts: TrainState, hyper: Hyper) -> tuple[TrainState, StepLog]:
@@ -202,24 +228,51 @@ def make_train(
         )  # (B,)
         nxt = env_step(ts.env_state, actions, env_params())
         s_next = batch_discretize(nxt.final_obs)  # (B,) pre-reset next state
-        target = td_targets(
-            ts.q,
-            nxt.reward,
-            s_next,
-            nxt.terminated,
-            hyper.gamma,
-            state=s,
-            action=actions,
-            operator=config.td_operator,
-            beta=config.al_beta,
-        )
+        history = ts.history
+        if history is None:
+            target = td_targets(
+                ts.q,
+                nxt.reward,
+                s_next,
+                nxt.terminated,
+                hyper.gamma,
+                state=s,
+                action=actions,
+                operator=config.td_operator,
+                beta=config.al_beta,
+            )
+            s_upd, a_upd, keep = s, actions, ~nxt.physics_fault
+        else:
+            history = history.push(
+                s,
+                actions,
+                nxt.reward,
+                nxt.terminated,
+                nxt.terminated | nxt.truncated,
+                s_next,
+                nxt.physics_fault,
+            )
+            target = nstep_targets(
+                ts.q,
+                history.reward,
+                history.terminated,
+                history.done,
+                history.next_state,
+                hyper.gamma,
+            )
+            # The oldest transition learns once the window is full, unless a physics
+            # fault lies inside its episode's part of the window.
+            alive = jnp.cumsum(history.done, axis=0) - history.done == 0  # (n, B)
+            faulty = jnp.any(history.fault & alive, axis=0)  # (B,)
+            full = ts.iteration >= config.n_step - 1
+            s_upd, a_upd, keep = history.state[0], history.action[0], full & ~faulty
         q, count = td_update(
             ts.q,
-            s,
-            actions,
+            s_upd,
+            a_upd,
             target,
             alpha,
-            mask=~nxt.physics_fault,
+            mask=keep,
             mode=config.batch_update,
             reduce=reduce,
         )
@@ -245,6 +298,7 @@ def make_train(
             solved_at_episode=jnp.where(newly, first, ts.solved_at_episode),
             solved_at_step=jnp.where(newly, env_steps, ts.solved_at_step),
             physics_faults=ts.physics_faults + jnp.sum(gather(nxt.physics_fault)).astype(jnp.int32),
+            history=history,
         )
         return ts, StepLog(done=done, returns=returns, epsilon=eps, alpha=alpha)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mjxpend.config import TrainConfig
-from mjxpend.qlearning import discretize, select_action, td_targets, td_update
+from mjxpend.qlearning import discretize, nstep_targets, select_action, td_targets, td_update
 from mjxpend.trainer import hyper_from_config, schedules, update_recent
 
 BINS = (2, 3, 4, 5)
@@ -130,3 +130,27 @@ def test_schedules_reach_their_floor() -> None:
         assert float(alpha(jnp.int32(10_000), hyper)) == pytest.approx(config.alpha_final)
         mid = float(epsilon(jnp.int32(50), hyper))
         assert config.eps_final < mid < 1.0
+
+
+def test_nstep_targets_hand_computed() -> None:
+    """n-step returns stop at an episode end; terminations do not bootstrap, truncations do."""
+    q = jnp.array([[1.0, 2.0], [4.0, 3.0], [0.0, 5.0]])
+    g = 0.5
+    # Three envs, windows of 3 steps (rows: oldest first).
+    reward = jnp.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    terminated = jnp.array([[False, True, False], [False, False, False], [False, False, False]])
+    truncated = jnp.array([[False, False, False], [False, False, True], [False, False, False]])
+    done = terminated | truncated
+    nxt = jnp.array([[0, 1, 2], [1, 0, 2], [2, 1, 0]])
+    target = nstep_targets(q, reward, terminated, done, nxt, g)
+    want = [
+        1 + g + g**2 + g**3 * 5.0,  # env 0: full window, bootstrap max Q(2) = 5 at gamma^3
+        1.0,  # env 1: terminated at the first step, no bootstrap, later steps ignored
+        1 + g + g**2 * 5.0,  # env 2: truncated at step 1, bootstrap max Q(2) at gamma^2
+    ]
+    np.testing.assert_allclose(np.asarray(target), want, rtol=1e-6)
+    # A window of one is the one-step target.
+    one = nstep_targets(q, reward[:1], terminated[:1], done[:1], nxt[:1], g)
+    np.testing.assert_allclose(
+        np.asarray(one), np.asarray(td_targets(q, reward[0], nxt[0], terminated[0], g))
+    )

@@ -163,3 +163,17 @@ def test_config_json_round_trip_and_rejects_bad_fields(tmp_path) -> None:
         config_from_dict({**data, "num_envs": "8"})
     with pytest.raises(ConfigError, match="unknown robot"):
         config_from_dict({**data, "env": {**data["env"], "robot": "r2d2"}})
+
+
+def test_nstep_window_fills_before_learning(tmp_path) -> None:
+    """With n-step targets the oldest transition learns only once n steps are in the window."""
+    config = tiny_config(tmp_path, num_envs=4, chunk_iters=7, n_step=3)
+    trainer = make_train(config)
+    ts = jax.jit(trainer.init)(jax.random.key(0))
+    assert ts.history is not None and ts.history.state.shape == (3, 4)
+    ts, _ = jax.jit(trainer.chunk)(ts, hyper_from_config(config))
+    assert int(ts.iteration) == 7
+    assert int(ts.physics_faults) == 0
+    assert int(np.asarray(ts.visits).sum()) == (7 - 3 + 1) * 4  # iterations 3..7, 4 envs
+    one = make_train(tiny_config(tmp_path, num_envs=4, chunk_iters=7, n_step=1))
+    assert jax.jit(one.init)(jax.random.key(0)).history is None
