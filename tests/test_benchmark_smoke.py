@@ -44,26 +44,9 @@ def _positive(value: object) -> bool:
     return isinstance(value, int | float) and math.isfinite(value) and value > 0
 
 
-@pytest.mark.timeout(SMOKE_TIMEOUT_S + 30)
-def test_sps_smoke(tmp_path: Path) -> None:
-    """sps.py on one tiny batch writes JSON, markdown and plot with positive figures."""
-    out, md, png = tmp_path / "sps.json", tmp_path / "sps.md", tmp_path / "sps.png"
-    cmd = [
-        "timeout",
-        str(SMOKE_TIMEOUT_S),
-        sys.executable,
-        str(BENCH / "sps.py"),
-        "--num-envs=2",
-        "--steps=2",
-        "--repeats=1",
-        "--native-steps=20",
-        "--procs=2",
-        # Time-to-first-step needs three more fresh compiles: too slow for this budget.
-        "--no-first-step",
-        f"--json={out}",
-        f"--md={md}",
-        f"--plot={png}",
-    ]
+def _run_bench(script: str, *args: str) -> subprocess.CompletedProcess:
+    """Run ``benchmarks/<script>`` under ``timeout`` with the fast-compile XLA flags."""
+    cmd = ["timeout", str(SMOKE_TIMEOUT_S), sys.executable, str(BENCH / script), *args]
     flags = " ".join([os.environ.get("XLA_FLAGS", ""), SMOKE_XLA_FLAGS]).strip()
     proc = subprocess.run(
         cmd,
@@ -74,7 +57,27 @@ def test_sps_smoke(tmp_path: Path) -> None:
         timeout=SMOKE_TIMEOUT_S + 15,
         check=False,
     )
-    assert proc.returncode == 0, f"sps.py exited {proc.returncode}:\n{proc.stderr[-3000:]}"
+    assert proc.returncode == 0, f"{script} exited {proc.returncode}:\n{proc.stderr[-3000:]}"
+    return proc
+
+
+@pytest.mark.timeout(SMOKE_TIMEOUT_S + 30)
+def test_sps_smoke(tmp_path: Path) -> None:
+    """sps.py on one tiny batch writes JSON, markdown and plot with positive figures."""
+    out, md, png = tmp_path / "sps.json", tmp_path / "sps.md", tmp_path / "sps.png"
+    _run_bench(
+        "sps.py",
+        "--num-envs=2",
+        "--steps=2",
+        "--repeats=1",
+        "--native-steps=20",
+        "--procs=2",
+        # Time-to-first-step needs three more fresh compiles: too slow for this budget.
+        "--no-first-step",
+        f"--json={out}",
+        f"--md={md}",
+        f"--plot={png}",
+    )
     result = json.loads(out.read_text())
 
     for key in ("cpu_model", "nproc", "jax", "mujoco", "mujoco_mjx", "xla_flags"):
@@ -165,11 +168,8 @@ def test_native_peer_matches_jax(params1: envlib.EnvParams) -> None:
 def test_greedy_probe_smoke(tmp_path: Path) -> None:
     """greedy_probe.py trains a tiny run and records greedy success in [0, 1] per evaluation."""
     out = tmp_path / "probe.json"
-    cmd = [
-        "timeout",
-        str(SMOKE_TIMEOUT_S),
-        sys.executable,
-        str(BENCH / "greedy_probe.py"),
+    proc = _run_bench(
+        "greedy_probe.py",
         "--robot=model2",
         "--num-envs=2",
         "--chunk-iters=5",
@@ -178,18 +178,7 @@ def test_greedy_probe_smoke(tmp_path: Path) -> None:
         "--eval-every=1",
         "--eval-episodes=2",
         f"--json={out}",
-    ]
-    flags = " ".join([os.environ.get("XLA_FLAGS", ""), SMOKE_XLA_FLAGS]).strip()
-    proc = subprocess.run(
-        cmd,
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env=os.environ | {"XLA_FLAGS": flags},
-        timeout=SMOKE_TIMEOUT_S + 15,
-        check=False,
     )
-    assert proc.returncode == 0, proc.stderr[-2000:]
     records = json.loads(out.read_text())["records"]
     assert [r["env_steps"] for r in records] == [10, 20]  # 2 chunks of 5 steps x 2 envs
     for rec in records:
