@@ -130,7 +130,8 @@ def bench_mjx_processes(
         reports = [json.loads(_readline(w, timeout)) for w in workers]
     finally:
         for w in workers:
-            w.kill() if w.poll() is None else None
+            if w.poll() is None:
+                w.kill()
             w.wait()
     window = max(r["end"] for r in reports) - min(r["start"] for r in reports)
     total = sum(r["physics_steps"] for r in reports)

@@ -74,6 +74,14 @@ def td_targets(
     return target
 
 
+def in_episode(done: jax.Array) -> jax.Array:
+    """(n, B) bool: step k of a window belongs to the episode of its oldest step (k = 0).
+
+    True until and including the first ``done`` of each column, False after it.
+    """
+    return jnp.cumsum(done, axis=0) - done == 0
+
+
 def nstep_targets(
     q: jax.Array,
     reward: jax.Array,
@@ -92,12 +100,10 @@ def nstep_targets(
     ``td_targets``.
     """
     n, b = reward.shape
-    ended = done.astype(q.dtype)  # (n, B)
-    # alive[k]: no end among steps 0..k-1, so step k still belongs to the episode.
-    alive = jnp.cumprod(jnp.concatenate([jnp.ones((1, b), q.dtype), 1.0 - ended[:-1]]), axis=0)
+    alive = in_episode(done)  # (n, B)
     powers = gamma ** jnp.arange(n, dtype=q.dtype)[:, None]  # (n, 1)
-    partial = jnp.sum(powers * reward * alive, axis=0)  # (B,)
-    first_end = done & (alive > 0)  # (n, B), at most one True per column
+    partial = jnp.sum(jnp.where(alive, powers * reward, 0.0), axis=0)  # (B,)
+    first_end = done & alive  # (n, B), at most one True per column
     last = jnp.where(jnp.any(first_end, axis=0), jnp.argmax(first_end, axis=0), n - 1)  # (B,)
     cols = jnp.arange(b)
     bootstrap = jnp.max(q[next_state[last, cols]], axis=-1) * gamma ** (last + 1)  # (B,)

@@ -17,7 +17,14 @@ from flax import struct
 
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig
-from mjxpend.qlearning import discretize, nstep_targets, select_action, td_targets, td_update
+from mjxpend.qlearning import (
+    discretize,
+    in_episode,
+    nstep_targets,
+    select_action,
+    td_targets,
+    td_update,
+)
 
 
 @struct.dataclass
@@ -262,8 +269,7 @@ def make_train(
             )
             # The oldest transition learns once the window is full, unless a physics
             # fault lies inside its episode's part of the window.
-            alive = jnp.cumsum(history.done, axis=0) - history.done == 0  # (n, B)
-            faulty = jnp.any(history.fault & alive, axis=0)  # (B,)
+            faulty = jnp.any(history.fault & in_episode(history.done), axis=0)  # (B,)
             full = ts.iteration >= config.n_step - 1
             s_upd, a_upd, keep = history.state[0], history.action[0], full & ~faulty
         q, count = td_update(
