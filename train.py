@@ -47,7 +47,16 @@ def main(argv: list[str] | None = None) -> int:
         f"train {summary['train_s']:.1f}s, {summary['sps']:,.0f} steps/s)"
     )
     if "greedy_success_rate" in summary:
-        print(f"greedy success {summary['greedy_success_rate']:.2f} over 100 fresh episodes")
+        n = summary["greedy_episodes"]
+        if "greedy_success_rate_last_table" in summary:
+            print(
+                f"greedy success {summary['greedy_success_rate']:.2f} over {n} fresh episodes: "
+                f"the selected table (env step {summary['selected_env_step']:,}, selection "
+                f"score {summary['selection_score']:.2f}); the last table "
+                f"{summary['greedy_success_rate_last_table']:.2f}"
+            )
+        else:
+            print(f"greedy success {summary['greedy_success_rate']:.2f} over {n} fresh episodes")
     print(f"wrote {config.ckpt_dir}")
     return 130 if summary["interrupted"] else 0
 

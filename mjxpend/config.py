@@ -81,11 +81,17 @@ class TrainConfig:
     q_init: float = _help(
         "initial value of every Q-table entry (100 = 1/(1-gamma): optimistic)", default=100.0
     )
-    bins: tuple[int, ...] = _help("bins per observation dimension x,v,c,w", default=(6, 2, 12, 12))
+    bins: tuple[int, ...] = _help("bins per observation dimension x,v,c,w", default=(6, 2, 16, 16))
     obs_range: tuple[float, ...] = _help(
         "half-width of the binned range per dimension, SI units (m, m/s, rad, rad/s)",
-        default=(0.02, 0.1, 0.015, 0.2),
+        default=(0.04, 0.1, 0.02, 0.267),
     )
+    select_every: int = _help(
+        "every this many chunks, run the greedy table on fresh episodes and keep the best "
+        "one as the run's policy (0 = the last table; docs/learning.md)",
+        default=10,
+    )
+    select_episodes: int = _help("fresh episodes per selection evaluation", default=100)
     solved_window: int = _help("episodes in the solved criterion's window", default=50)
     solved_return: float = _help("mean return over the window that counts as solved", default=400.0)
     stop_when_solved: bool = _help("stop training once the criterion holds", default=True)
@@ -163,6 +169,8 @@ def validate(config: TrainConfig) -> TrainConfig:
         (len(config.obs_range) == 4, "--obs-range needs 4 values (x,v,c,w)"),
         (all(r > 0 for r in config.obs_range), "--obs-range values must be positive"),
         (config.solved_window > 0, "--solved-window must be positive"),
+        (config.select_every >= 0, f"--select-every must be >= 0, got {config.select_every}"),
+        (config.select_episodes > 0, "--select-episodes must be positive"),
         (e.substeps > 0, f"--substeps must be positive, got {e.substeps}"),
         (e.delta_mm > 0, f"--delta-mm must be positive, got {e.delta_mm}"),
         (e.max_steps > 0, f"--max-steps must be positive, got {e.max_steps}"),

@@ -36,6 +36,7 @@ from mjxpend.qlearning import greedy_policy
 from mjxpend.robot import ROBOTS, load_model, read_geometry
 
 CONTROLLERS: tuple[str, ...] = ("qlearning", "lqr")
+TABLES: tuple[str, ...] = ("selected", "last")
 EVAL_SUBDIR = "eval"
 PERTURB_SEED_OFFSET = 7_919  # robustness starts never share keys with the main evaluation
 
@@ -60,6 +61,8 @@ class Target:
     source: Path | None  # training directory, if any
     step: int | None  # checkpoint step, if any
     flat: dict[str, np.ndarray] | None  # checkpoint arrays, if any
+    q: np.ndarray | None = None  # (S, 2) the evaluated table, if any
+    table: str | None = None  # which table of the checkpoint that is, in words
 
 
 def build_parser() -> Parser:
@@ -77,6 +80,13 @@ def build_parser() -> Parser:
         choices=CONTROLLERS,
         default="qlearning",
         help="greedy Q-table of DIR, or the LQR baseline (default: qlearning)",
+    )
+    p.add_argument(
+        "--table",
+        choices=TABLES,
+        default="selected",
+        help="Q-table of DIR: the one the run selected by greedy evaluation, or the last "
+        "one trained (default: selected; runs without selection have only the last)",
     )
     p.add_argument("--robot", choices=ROBOTS, help="robot for --controller lqr without DIR")
     p.add_argument("--json", type=Path, help="write eval.json here instead of the output dir")
@@ -120,13 +130,14 @@ def resolve(ns: Any, parser: Parser) -> Target:
         parser.error("DIR is required (or pass --controller lqr --robot NAME)")
     if ns.controller == "lqr" and ns.dir is None and ns.robot is None:
         parser.error("--controller lqr needs --robot NAME or a training DIR")
-    step = flat = None
+    step = flat = q = table = None
     if ns.dir is not None:
         stage(f"loading checkpoint from {ns.dir}")
         config, flat, step, warnings = checkpoint.load(ns.dir, ns.step)
         for w in warnings:
             print(f"warning: {w}", file=sys.stderr)
         _check_arrays(config, flat, step)
+        q, table = choose_table(config, flat, ns.table)
         if ns.robot is not None and ns.robot != config.robot:
             raise ConfigError(
                 f"--robot {ns.robot} does not match the checkpoint's robot {config.robot}"
@@ -153,13 +164,17 @@ def resolve(ns: Any, parser: Parser) -> Target:
         source=None if ns.dir is None else Path(ns.dir),
         step=step,
         flat=flat,
+        q=q,
+        table=table,
     )
 
 
 def _check_arrays(config: TrainConfig, flat: dict[str, np.ndarray], step: int) -> None:
     """The Q-table and visit counts must match the config that claims to have made them."""
     expected = (config.n_states, 2)
-    for name in ("q", "visits"):
+    for name in ("q", "visits", "best_q"):
+        if name == "best_q" and name not in flat:
+            continue  # checkpoints of runs without selection
         if name not in flat:
             raise CheckpointError(f"checkpoint step {step} lacks array {name!r}")
         if flat[name].shape != expected:
@@ -167,8 +182,22 @@ def _check_arrays(config: TrainConfig, flat: dict[str, np.ndarray], step: int) -
                 f"checkpoint step {step} was written by an incompatible config: {name!r} "
                 f"has shape {list(flat[name].shape)}, config bins give {list(expected)}"
             )
-    if not np.all(np.isfinite(flat["q"])):
+    if not all(np.all(np.isfinite(flat[n])) for n in ("q", "best_q") if n in flat):
         raise CheckpointError(f"checkpoint step {step} holds non-finite Q values")
+
+
+def choose_table(
+    config: TrainConfig, flat: dict[str, np.ndarray], which: str
+) -> tuple[np.ndarray, str]:
+    """(table (S, 2), description): the run's selected table, or its last one."""
+    selected = config.select_every > 0 and "best_q" in flat and float(flat["best_score"]) >= 0
+    if which == "selected" and selected:
+        desc = (
+            f"selected table (selection score {float(flat['best_score']):.2f} at env step "
+            f"{int(flat['best_env_step']):,})"
+        )
+        return flat["best_q"], desc
+    return flat["q"], "last table"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,8 +241,8 @@ def evaluate_batch(
 def policy_params(target: Target, gain: jax.Array, controller: str | None = None) -> PolicyParams:
     """Inputs that select ``controller`` (default: the evaluated one)."""
     controller = controller or target.controller
-    if target.flat is not None:
-        q = jnp.asarray(target.flat["q"], dtype=jnp.float32)
+    if target.q is not None:
+        q = jnp.asarray(target.q, dtype=jnp.float32)
     else:
         q = jnp.zeros((target.config.n_states, 2), jnp.float32)
     return PolicyParams(q=q, gain=gain, use_lqr=jnp.array(controller == "lqr"))
@@ -238,7 +267,7 @@ def summarize(res: Rollout, max_steps: int) -> dict[str, Any]:
 def print_table(result: dict[str, Any]) -> None:
     """The headline numbers as a two-column table on stdout."""
     step = result["checkpoint_step"]
-    source = "LQR baseline" if step is None else f"Q-table, checkpoint step {step}"
+    source = "LQR baseline" if step is None else f"{result['table']}, checkpoint step {step}"
     rows = [
         ("controller", f"{result['controller']} ({source})"),
         ("robot", result["robot"]),
@@ -296,14 +325,14 @@ def make_figures(
             )
         else:
             stage("no metrics.jsonl records: learning curve skipped")
-        assert target.flat is not None
+        assert target.flat is not None and target.q is not None
         written.append(
             plots.policy_maps(
-                target.flat["q"],
+                target.q,
                 target.flat["visits"],
                 tuple(cfg.bins),
                 tuple(cfg.obs_range),
-                f"Q-table of {cfg.robot} at checkpoint step {target.step}",
+                f"{target.table} of {cfg.robot}, checkpoint step {target.step}",
                 out / "policy.png",
             )
         )
@@ -417,6 +446,7 @@ def evaluate(target: Target, ns: Any) -> dict[str, Any]:
         "controller": target.controller,
         "checkpoint_step": target.step,
         "checkpoint_dir": None if target.source is None else str(target.source),
+        "table": target.table,
         "seed": ns.seed,
         "max_steps": cfg.env.max_steps,
         **summarize(res, cfg.env.max_steps),

@@ -6,6 +6,7 @@ import dataclasses
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,8 @@ from mjxpend.trainer import TrainState, hyper_from_config, make_train
 
 FINAL_EVAL_EPISODES = 100
 EVAL_SEED_OFFSET = 10_007  # evaluation starts never share keys with training
+# Selection evaluations draw their own starts: the final evaluation stays independent.
+SELECT_SEED_OFFSET = 20_011
 
 
 def prepare_dir(ckpt_dir: str) -> Path:
@@ -85,17 +88,50 @@ def _chunk_record(ts: TrainState, log: Any, chunk: int, sps: float, wall: float)
     }
 
 
-def greedy_success(config: TrainConfig, params: Any, q: jax.Array, episodes: int) -> dict:
-    """Greedy policy on fresh episodes: success rate and mean length."""
-    policy = greedy_policy(q, tuple(config.bins), jnp.asarray(config.obs_range))
-    key = jax.random.key(config.seed + EVAL_SEED_OFFSET)
-    res = jax.jit(lambda k: rollout(policy, params, k, episodes))(key)
-    length = np.asarray(res.length)
+GreedyEval = Callable[[jax.Array, jax.Array], jax.Array]  # (q, key) -> lengths (E,)
+
+
+def make_greedy_eval(config: TrainConfig, params: Any, episodes: int) -> GreedyEval:
+    """Jitted ``(q, key) -> episode lengths (E,)`` of the greedy table; compiles once."""
+    bins, ranges = tuple(config.bins), jnp.asarray(config.obs_range)
+
+    def lengths(q: jax.Array, key: jax.Array) -> jax.Array:
+        return rollout(greedy_policy(q, bins, ranges), params, key, episodes).length
+
+    return jax.jit(lengths)
+
+
+def greedy_success(
+    config: TrainConfig, params: Any, q: jax.Array, episodes: int, evaluate: GreedyEval | None
+) -> dict:
+    """Greedy policy on fresh episodes (never those of selection): success and length."""
+    evaluate = make_greedy_eval(config, params, episodes) if evaluate is None else evaluate
+    length = np.asarray(evaluate(q, jax.random.key(config.seed + EVAL_SEED_OFFSET)))
     return {
         "greedy_episodes": episodes,
         "greedy_success_rate": float(np.mean(length >= params.max_steps)),
         "greedy_mean_length": float(np.mean(length)),
     }
+
+
+def select_best(
+    ts: TrainState, evaluate: GreedyEval, seed: int, chunk: int, max_steps: int
+) -> tuple[TrainState, float]:
+    """Score the current table on fresh starts; keep it as ``best_q`` if it ties or wins.
+
+    Ties go to the newer table (more training behind the same score). The starts depend
+    on (seed, chunk) only, so a resumed run selects exactly as an uninterrupted one.
+    """
+    key = jax.random.fold_in(jax.random.key(seed + SELECT_SEED_OFFSET), chunk)
+    score = float(np.mean(np.asarray(evaluate(ts.q, key)) >= max_steps))
+    if score >= float(ts.best_score):
+        # Copies: the chunk donates its input, and two fields may not share one buffer.
+        ts = ts.replace(
+            best_q=jnp.copy(ts.q),
+            best_score=jnp.float32(score),
+            best_env_step=jnp.int32(int(ts.env_steps)),
+        )
+    return ts, score
 
 
 def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL_EPISODES) -> dict:
@@ -154,7 +190,8 @@ def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL
         file=sys.stderr,
         dynamic_ncols=True,
     )
-    train_s = 0.0
+    select_eval = make_greedy_eval(config, trainer.params, config.select_episodes)
+    train_s = select_s = 0.0
     solved_wall = None
     last_saved = -1
     interrupted = None
@@ -168,10 +205,18 @@ def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL
             dt = time.perf_counter() - t0
             train_s += dt
             sps = config.chunk_iters * config.num_envs / dt
-            record = _chunk_record(ts, log, chunk, sps, time.perf_counter() - t_start)
-            metrics.append(metrics_path, record)
             if ts.solved and solved_wall is None:
                 solved_wall = time.perf_counter() - t_start
+            record = _chunk_record(ts, log, chunk, sps, time.perf_counter() - t_start)
+            # The table a run ends with (budget spent or solved) is always a candidate.
+            last = chunk == config.num_chunks - 1 or (config.stop_when_solved and bool(ts.solved))
+            if config.select_every and ((chunk + 1) % config.select_every == 0 or last):
+                t_select = time.perf_counter()
+                ts, record["selection_score"] = select_best(
+                    ts, select_eval, config.seed, chunk, trainer.params.max_steps
+                )
+                select_s += time.perf_counter() - t_select
+            metrics.append(metrics_path, record)
             bar.update(config.chunk_iters * config.num_envs)
             bar.set_postfix(
                 ep=record["episodes"],
@@ -180,6 +225,7 @@ def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL
                 alpha=f"{record['alpha']:.3f}",
                 sps=f"{sps:,.0f}",
                 solved=f"@{record['solved_at_episode']}" if record["solved"] else "no",
+                **({"best": f"{float(ts.best_score):.2f}"} if config.select_every else {}),
             )
             if (chunk + 1) % config.ckpt_every == 0:
                 checkpoint.save(mngr, int(ts.iteration), ts, config)
@@ -206,12 +252,25 @@ def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL
         "setup_s": setup_s,
         "compile_s": compile_s,
         "train_s": train_s,
+        "select_s": select_s,
         "sps": (int(ts.env_steps) - start_chunk * config.chunk_iters * config.num_envs)
         / max(train_s, 1e-9),
         "interrupted": signal.Signals(interrupted).name if interrupted else None,
         "checkpoint_step": int(ts.iteration),
     }
+    if config.select_every:
+        summary["selection_score"] = float(ts.best_score)
+        summary["selected_env_step"] = int(ts.best_env_step)
     if final_eval and interrupted is None:
-        summary.update(greedy_success(config, trainer.params, ts.q, final_eval))
+        final = (
+            select_eval
+            if final_eval == config.select_episodes
+            else make_greedy_eval(config, trainer.params, final_eval)
+        )
+        policy_q = ts.best_q if config.select_every else ts.q
+        summary.update(greedy_success(config, trainer.params, policy_q, final_eval, final))
+        if config.select_every:
+            last = greedy_success(config, trainer.params, ts.q, final_eval, final)
+            summary["greedy_success_rate_last_table"] = last["greedy_success_rate"]
     checkpoint.write_json_atomic(out / "summary.json", summary)
     return summary

@@ -76,6 +76,11 @@ class TrainState:
     solved_at_episode: jax.Array  # () int32, -1 until solved
     solved_at_step: jax.Array  # () int32 env steps when solved, -1 until solved
     physics_faults: jax.Array  # () int32
+    # Best-table selection (``run.py``, ``--select-every``): the table whose greedy
+    # evaluation scored highest so far; the chunk carries these through untouched.
+    best_q: jax.Array  # (S, 2)
+    best_score: jax.Array  # () greedy success rate of best_q, -1 before any evaluation
+    best_env_step: jax.Array  # () int32 env steps when best_q was taken, -1 before
     history: History | None = None  # only with n_step > 1
 
 
@@ -209,8 +214,9 @@ def make_train(
             local(jax.random.split(k_env, n_envs)), env_params()
         )
         zero = jnp.zeros((), jnp.int32)
+        q = jnp.full((config.n_states, 2), config.q_init, jnp.float32)
         return TrainState(
-            q=jnp.full((config.n_states, 2), config.q_init, jnp.float32),
+            q=q,
             visits=jnp.zeros((config.n_states, 2), jnp.int32),
             env_state=env_state,
             key=k_train,
@@ -222,6 +228,9 @@ def make_train(
             solved_at_episode=zero - 1,
             solved_at_step=zero - 1,
             physics_faults=zero,
+            best_q=q,
+            best_score=jnp.float32(-1.0),
+            best_env_step=zero - 1,
             history=History.empty(config.n_step, n_local) if config.n_step > 1 else None,
         )
 

@@ -22,6 +22,7 @@ def tiny_config(ckpt_dir: Path, **kw) -> TrainConfig:
         ckpt_every=2,
         eps_decay_steps=2_000,
         alpha_decay_steps=4_000,
+        select_every=0,  # selection compiles an evaluation; the tests that need it opt in
         ckpt_dir=str(ckpt_dir),
     )
     base.update(kw)

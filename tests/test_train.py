@@ -15,8 +15,8 @@ from mjxpend import checkpoint
 from mjxpend.config import ConfigError, config_from_dict, config_to_dict
 from mjxpend.evaluate import rollout
 from mjxpend.qlearning import greedy_policy
-from mjxpend.run import run
-from mjxpend.trainer import hyper_from_config, make_train
+from mjxpend.run import run, select_best
+from mjxpend.trainer import TrainState, hyper_from_config, make_train
 
 
 def _q(ckpt_dir) -> np.ndarray:
@@ -65,8 +65,11 @@ def test_cli_smoke_writes_outputs(tmp_path) -> None:
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     for key in ("robot", "seed", "solved", "solved_at_episode", "episodes", "env_steps",
-                "wall_s", "compile_s", "sps", "greedy_success_rate"):  # fmt: skip
+                "wall_s", "compile_s", "sps", "greedy_success_rate", "selection_score",
+                "greedy_success_rate_last_table"):  # fmt: skip
         assert key in summary
+    # The default selection always scores the table the run ends with.
+    assert summary["selected_env_step"] == 800 and 0.0 <= summary["selection_score"] <= 1.0
     assert summary["env_steps"] == 800 and summary["robot"] == "model1"
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 4 and all("epsilon" in json.loads(x) for x in lines)
@@ -177,3 +180,55 @@ def test_nstep_window_fills_before_learning(tmp_path) -> None:
     assert int(np.asarray(ts.visits).sum()) == (7 - 3 + 1) * 4  # iterations 3..7, 4 envs
     one = make_train(tiny_config(tmp_path, num_envs=4, chunk_iters=7, n_step=1))
     assert jax.jit(one.init)(jax.random.key(0)).history is None
+
+
+def _bare_state(q: jax.Array, env_steps: int) -> TrainState:
+    """A TrainState with only the fields selection reads; the rest are placeholders."""
+    zero = jnp.zeros((), jnp.int32)
+    return TrainState(
+        q=q, visits=None, env_state=None, key=None, iteration=zero,
+        env_steps=jnp.int32(env_steps), episodes=zero, recent=None, solved=None,
+        solved_at_episode=zero, solved_at_step=zero, physics_faults=zero,
+        best_q=jnp.zeros_like(q), best_score=jnp.float32(-1.0), best_env_step=zero - 1,
+    )  # fmt: skip
+
+
+def test_selection_keeps_the_best_table() -> None:
+    """select_best keeps a table that ties or beats the best score, as its own copy."""
+    scores = iter([0.5, 0.25, 0.5])
+    seen_keys = []
+
+    def fake_eval(q: jax.Array, key: jax.Array) -> jax.Array:
+        seen_keys.append(np.asarray(jax.random.key_data(key)))
+        return jnp.where(jnp.arange(4) < 4 * next(scores), 500, 10)  # (4,) lengths
+
+    ts = _bare_state(jnp.full((3, 2), 1.0), env_steps=10)
+    ts, score = select_best(ts, fake_eval, seed=0, chunk=0, max_steps=500)
+    assert score == 0.5 and float(ts.best_score) == 0.5 and int(ts.best_env_step) == 10
+    assert ts.best_q.unsafe_buffer_pointer() != ts.q.unsafe_buffer_pointer()
+    ts = ts.replace(q=jnp.full((3, 2), 2.0), env_steps=jnp.int32(20))
+    ts, score = select_best(ts, fake_eval, seed=0, chunk=1, max_steps=500)
+    assert score == 0.25 and int(ts.best_env_step) == 10  # worse: the old table stays
+    np.testing.assert_array_equal(ts.best_q, np.full((3, 2), 1.0))
+    ts = ts.replace(q=jnp.full((3, 2), 3.0), env_steps=jnp.int32(30))
+    ts, _ = select_best(ts, fake_eval, seed=0, chunk=2, max_steps=500)
+    assert int(ts.best_env_step) == 30  # a tie goes to the newer table
+    np.testing.assert_array_equal(ts.best_q, np.full((3, 2), 3.0))
+    # Each evaluation draws its own starts.
+    assert not np.array_equal(seen_keys[0], seen_keys[1])
+
+
+def test_run_selects_the_best_evaluated_table(tmp_path) -> None:
+    """With --select-every 1 the summary's selection is the best per-chunk score."""
+    config = tiny_config(tmp_path, select_every=1, select_episodes=4, total_steps=8 * 25 * 3)
+    summary = run(config, progress=False, final_eval=0)
+    records = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    scores = [r["selection_score"] for r in records]
+    assert len(scores) == 3
+    assert summary["selection_score"] == max(scores)
+    best = max(i for i, s in enumerate(scores) if s == max(scores))
+    assert summary["selected_env_step"] == records[best]["env_steps"]
+    _, flat, _, _ = checkpoint.load(tmp_path)
+    assert flat["best_q"].shape == flat["q"].shape
+    if best == len(scores) - 1:
+        np.testing.assert_array_equal(flat["best_q"], flat["q"])
