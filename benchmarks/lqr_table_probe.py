@@ -3,7 +3,7 @@
 Builds the "LQR-majority" table for the configured bins — every cell takes the action
 the LQR-sign controller chooses most often there — by DAgger-style rounds: collect
 states with 10 % random actions, first under LQR, then under the current table,
-label them with LQR's action, re-take the majority. Then sets Q = q_init + gap on the
+label them with LQR's action, re-take the majority. Then sets Q = q_start + gap on the
 table's action and trains from it with ``train.py``'s flags, evaluating the greedy
 table every few chunks (``greedy_probe.probe``). Prints the table's greedy success and
 the learning curve; ``docs/learning.md`` reports one run of
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         fail(str(err))
     table, _, _ = lqr_majority_table(config, rounds)
-    q0 = config.q_init + gap * jax.nn.one_hot(jnp.asarray(table), 2)  # (S, 2)
+    q0 = config.q_start + gap * jax.nn.one_hot(jnp.asarray(table), 2)  # (S, 2)
     records = probe(config, every, 100, q0=q0)
     rates = [r["greedy_success_rate"] for r in records]
     print(f"after Q-learning: final greedy {rates[-1]:.2f}, best {max(rates):.2f}")

@@ -144,7 +144,7 @@ class NativePeer:
         self.rng = np.random.default_rng(seed)
         self.bins = tuple(config.bins)
         self.ranges = np.asarray(config.obs_range, dtype=np.float64)
-        self.q = np.full((config.n_states, 2), config.q_init)
+        self.q = np.full((config.n_states, 2), config.q_start)
         self.visits = np.zeros((config.n_states, 2), np.int64)
         self.eps_shape = unit_schedule(config.schedule, config.eps_decay_steps)
         self.alpha_shape = unit_schedule(config.schedule, config.alpha_decay_steps)

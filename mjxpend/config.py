@@ -78,8 +78,10 @@ class TrainConfig:
     al_beta: float = _help(
         "advantage-learning beta (only with --td-operator advantage)", default=0.9
     )
-    q_init: float = _help(
-        "initial value of every Q-table entry (100 = 1/(1-gamma): optimistic)", default=100.0
+    q_init: float | None = _help(
+        "initial value of every Q-table entry (default: 1/(1-gamma), the largest return: "
+        "optimistic)",
+        default=None,
     )
     bins: tuple[int, ...] = _help("bins per observation dimension x,v,c,w", default=(6, 2, 16, 16))
     obs_range: tuple[float, ...] = _help(
@@ -89,7 +91,7 @@ class TrainConfig:
     select_every: int = _help(
         "every this many chunks, run the greedy table on fresh episodes and keep the best "
         "one as the run's policy (0 = the last table; docs/learning.md)",
-        default=10,
+        default=20,
     )
     select_episodes: int = _help("fresh episodes per selection evaluation", default=100)
     solved_window: int = _help("episodes in the solved criterion's window", default=50)
@@ -113,6 +115,11 @@ class TrainConfig:
     def alpha_final(self) -> float:
         """Minimum alpha after resolving the per-robot paper default."""
         return PAPER_ALPHA_MIN[self.robot] if self.alpha_min is None else self.alpha_min
+
+    @property
+    def q_start(self) -> float:
+        """Initial Q value after resolving the 1/(1-gamma) default."""
+        return 1.0 / (1.0 - self.gamma) if self.q_init is None else self.q_init
 
     @property
     def n_states(self) -> int:

@@ -214,7 +214,7 @@ def make_train(
             local(jax.random.split(k_env, n_envs)), env_params()
         )
         zero = jnp.zeros((), jnp.int32)
-        q = jnp.full((config.n_states, 2), config.q_init, jnp.float32)
+        q = jnp.full((config.n_states, 2), config.q_start, jnp.float32)
         return TrainState(
             q=q,
             visits=jnp.zeros((config.n_states, 2), jnp.int32),

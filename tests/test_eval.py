@@ -6,6 +6,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -69,6 +70,7 @@ def ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
         num_envs=8,
         total_steps=800,
         chunk_iters=25,
+        select_episodes=16,  # the selection scores the last chunk's table
         ckpt_dir=str(out),
     )
     run(config, progress=False, final_eval=0)
@@ -90,6 +92,7 @@ def test_eval_json_fields(evaluated: tuple[Path, dict]) -> None:
     assert result["controller"] == "qlearning"
     assert result["episodes"] == 16
     assert result["checkpoint_step"] == 100  # 800 steps / 8 envs
+    assert result["table"].startswith("selected table (selection score")
     assert 1 <= result["min_length"] <= result["mean_length"] <= 500
     assert 0.0 <= result["success_rate"] <= 1.0
     assert 0.0 < result["mean_abs_angle_deg"] <= result["max_abs_angle_deg"]
@@ -120,6 +123,24 @@ def test_eval_json_elsewhere_and_same_numbers(
     for key in ("mean_length", "min_length", "success_rate", "max_abs_x_cm"):
         assert again[key] == evaluated[1][key]
     assert again["figures"] == []
+
+
+def test_eval_table_choice(ckpt: Path, tmp_path: Path) -> None:
+    """--table last evaluates the last table; runs without selection only have that one."""
+    target = tmp_path / "last.json"
+    args = [str(ckpt), "--episodes", EPISODES, "--no-plots", "--json", str(target)]
+    assert eval_main([*args, "--table", "last"]) == 0
+    assert json.loads(target.read_text())["table"] == "last table"
+    off = TrainConfig(env=EnvConfig(robot="model1"), select_every=0)
+    on = dataclasses.replace(off, select_every=5)
+    q, best = np.zeros((off.n_states, 2)), np.ones((off.n_states, 2))
+    flat = {"q": q, "best_q": best, "best_score": np.float32(0.5), "best_env_step": 8}
+    assert evalcli.choose_table(off, flat, "selected")[1] == "last table"
+    chosen, desc = evalcli.choose_table(on, flat, "selected")
+    assert chosen is best and "0.50" in desc
+    assert evalcli.choose_table(on, flat, "last")[0] is q
+    unscored = {**flat, "best_score": np.float32(-1.0)}
+    assert evalcli.choose_table(on, unscored, "selected")[0] is q
 
 
 def _corrupt(ckpt: Path, tmp_path: Path, kind: str) -> Path:

@@ -12,7 +12,7 @@ from helpers import run_script, tiny_config, tiny_flags
 
 import train as train_script
 from mjxpend import checkpoint
-from mjxpend.config import ConfigError, config_from_dict, config_to_dict
+from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
 from mjxpend.evaluate import rollout
 from mjxpend.qlearning import greedy_policy
 from mjxpend.run import run, select_best
@@ -232,3 +232,12 @@ def test_run_selects_the_best_evaluated_table(tmp_path) -> None:
     assert flat["best_q"].shape == flat["q"].shape
     if best == len(scores) - 1:
         np.testing.assert_array_equal(flat["best_q"], flat["q"])
+
+
+def test_q_init_defaults_to_the_largest_return() -> None:
+    """Without --q-init the table starts at 1/(1-gamma), the return of never failing."""
+    assert TrainConfig().q_start == pytest.approx(100.0)
+    assert TrainConfig(gamma=0.995).q_start == pytest.approx(200.0)
+    assert TrainConfig(gamma=0.995, q_init=7.0).q_start == 7.0
+    back = config_from_dict(config_to_dict(TrainConfig(q_init=None)))
+    assert back.q_init is None and back.q_start == pytest.approx(100.0)
