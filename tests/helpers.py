@@ -33,7 +33,7 @@ def tiny_flags(ckpt_dir: Path, total_steps: int = 800) -> list[str]:
     """The command-line spelling of ``tiny_config``."""
     return [
         "--robot", "model1", "--num-envs", "8", "--chunk-iters", "25", "--ckpt-every", "2",
-        "--eps-decay-steps", "2000", "--alpha-decay-steps", "4000",
+        "--eps-decay-steps", "2000", "--alpha-decay-steps", "4000", "--select-every", "0",
         "--total-steps", str(total_steps), "--ckpt-dir", str(ckpt_dir),
     ]  # fmt: skip
 

@@ -61,15 +61,15 @@ def test_resume_is_exact(tmp_path) -> None:
 def test_cli_smoke_writes_outputs(tmp_path) -> None:
     """train.py with a tiny budget exits 0 and writes checkpoints, metrics, summary."""
     out = tmp_path / "ck"
-    proc = run_script(["train.py", *tiny_flags(out)])
+    proc = run_script(["train.py", *tiny_flags(out), "--select-every", "2"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     for key in ("robot", "seed", "solved", "solved_at_episode", "episodes", "env_steps",
                 "wall_s", "compile_s", "sps", "greedy_success_rate", "selection_score",
                 "greedy_success_rate_last_table"):  # fmt: skip
         assert key in summary
-    # The default selection always scores the table the run ends with.
-    assert summary["selected_env_step"] == 800 and 0.0 <= summary["selection_score"] <= 1.0
+    # Chunks 2 and 4 (the last) are scored; a tie goes to the newer table.
+    assert summary["selected_env_step"] in (400, 800) and 0.0 <= summary["selection_score"] <= 1.0
     assert summary["env_steps"] == 800 and summary["robot"] == "model1"
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 4 and all("epsilon" in json.loads(x) for x in lines)
