@@ -172,9 +172,8 @@ def resolve(ns: Any, parser: Parser) -> Target:
 def _check_arrays(config: TrainConfig, flat: dict[str, np.ndarray], step: int) -> None:
     """The Q-table and visit counts must match the config that claims to have made them."""
     expected = (config.n_states, 2)
-    for name in ("q", "visits", "best_q"):
-        if name == "best_q" and name not in flat:
-            continue  # checkpoints of runs without selection
+    # best_q is absent from checkpoints written before selection existed.
+    for name in ("q", "visits", *(("best_q",) if "best_q" in flat else ())):
         if name not in flat:
             raise CheckpointError(f"checkpoint step {step} lacks array {name!r}")
         if flat[name].shape != expected:

@@ -101,15 +101,12 @@ def make_greedy_eval(config: TrainConfig, params: Any, episodes: int) -> GreedyE
     return jax.jit(lengths)
 
 
-def greedy_success(
-    config: TrainConfig, params: Any, q: jax.Array, episodes: int, evaluate: GreedyEval | None
-) -> dict:
+def greedy_success(config: TrainConfig, max_steps: int, q: jax.Array, evaluate: GreedyEval) -> dict:
     """Greedy policy on fresh episodes (never those of selection): success and length."""
-    evaluate = make_greedy_eval(config, params, episodes) if evaluate is None else evaluate
     length = np.asarray(evaluate(q, jax.random.key(config.seed + EVAL_SEED_OFFSET)))
     return {
-        "greedy_episodes": episodes,
-        "greedy_success_rate": float(np.mean(length >= params.max_steps)),
+        "greedy_episodes": int(length.size),
+        "greedy_success_rate": float(np.mean(length >= max_steps)),
         "greedy_mean_length": float(np.mean(length)),
     }
 
@@ -120,7 +117,8 @@ def select_best(
     """Score the current table on fresh starts; keep it as ``best_q`` if it ties or wins.
 
     Ties go to the newer table (more training behind the same score). The starts depend
-    on (seed, chunk) only, so a resumed run selects exactly as an uninterrupted one.
+    on (seed, chunk) only, so a run resumed after Ctrl-C scores the same tables on the
+    same starts as an uninterrupted one.
     """
     key = jax.random.fold_in(jax.random.key(seed + SELECT_SEED_OFFSET), chunk)
     score = float(np.mean(np.asarray(evaluate(ts.q, key)) >= max_steps))
@@ -267,10 +265,11 @@ def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL
             if final_eval == config.select_episodes
             else make_greedy_eval(config, trainer.params, final_eval)
         )
+        max_steps = trainer.params.max_steps
         policy_q = ts.best_q if config.select_every else ts.q
-        summary.update(greedy_success(config, trainer.params, policy_q, final_eval, final))
+        summary.update(greedy_success(config, max_steps, policy_q, final))
         if config.select_every:
-            last = greedy_success(config, trainer.params, ts.q, final_eval, final)
-            summary["greedy_success_rate_last_table"] = last["greedy_success_rate"]
+            last_table = greedy_success(config, max_steps, ts.q, final)
+            summary["greedy_success_rate_last_table"] = last_table["greedy_success_rate"]
     checkpoint.write_json_atomic(out / "summary.json", summary)
     return summary
