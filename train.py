@@ -15,6 +15,9 @@ from mjxpend.config import ConfigError, validate
 from mjxpend.run import run
 from mjxpend.sweep import parse_grid, plot, run_sweep
 
+# The greedy success the project aims for (docs/learning.md, "The greedy target").
+GREEDY_TARGET = 0.95
+
 
 def main(argv: list[str] | None = None) -> int:
     """Parse flags, train, print the summary; user errors exit 2 without a traceback."""
@@ -57,6 +60,11 @@ def main(argv: list[str] | None = None) -> int:
             )
         else:
             print(f"greedy success {summary['greedy_success_rate']:.2f} over {n} fresh episodes")
+        if summary["greedy_success_rate"] < GREEDY_TARGET:
+            print(
+                f"greedy success below {GREEDY_TARGET:.2f}: README.md (Quickstart) and "
+                "docs/learning.md (The greedy target) give the flags measured to reach it"
+            )
     print(f"wrote {config.ckpt_dir}")
     return 130 if summary["interrupted"] else 0
 

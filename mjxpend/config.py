@@ -68,6 +68,11 @@ class TrainConfig:
         "duplicate (s, a) hits in one batched step: sequential (1-(1-alpha)^n) or mean",
         default="sequential",
     )
+    count_alpha: bool = _help(
+        "per-cell rate never below the sample average 1/(visits+1), so rare cells keep "
+        "learning after alpha decays (docs/learning.md)",
+        default=False,
+    )
     td_operator: str = _help(
         f"TD target: {', '.join(TD_OPERATORS)} (max = paper eq. 5; others: docs/learning.md)",
         default="max",

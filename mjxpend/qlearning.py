@@ -120,6 +120,7 @@ def td_update(
     mask: jax.Array | None = None,
     mode: str = "sequential",
     reduce: Callable[[jax.Array], jax.Array] | None = None,
+    visits: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Batched Q update; returns (new Q (S, A), per-cell sample counts (S, A)).
 
@@ -130,6 +131,9 @@ def td_update(
     batch). Either way one transition gives eq. 5 and duplicates never depend on which
     writer a scatter keeps. ``mask`` drops transitions (e.g. physics faults) entirely.
     ``reduce`` combines the per-cell sums and counts across shards (e.g. ``psum``).
+    With ``visits`` (S, A), the updates each cell had before, the rate is never below
+    the sample average's ``n / (visits + 1 + n)`` (the initial value counts as one
+    sample), so rarely visited cells keep learning after ``alpha`` has decayed.
     """
     mask = jnp.ones_like(target, dtype=bool) if mask is None else mask
     delta = jnp.where(mask, target - q[state, action], 0.0)  # (B,)
@@ -144,6 +148,9 @@ def td_update(
         rate = alpha
     else:
         raise ValueError(f"unknown batch update mode {mode!r}; valid: sequential, mean")
+    if visits is not None:
+        average = count / (visits.astype(q.dtype) + 1.0 + count)  # (S, A)
+        rate = jnp.maximum(rate, average)
     q_new = q + rate * delta_sum / jnp.maximum(count, 1.0)
     return q_new, count.astype(jnp.int32)
 

@@ -290,6 +290,7 @@ def make_train(
             mask=keep,
             mode=config.batch_update,
             reduce=reduce,
+            visits=ts.visits if config.count_alpha else None,
         )
         done = nxt.terminated | nxt.truncated  # (B,)
         returns = (nxt.episode_length - nxt.terminated.astype(jnp.int32)).astype(jnp.float32)

@@ -96,6 +96,26 @@ def test_scatter_update_matches_hand_computed_with_duplicates() -> None:
         td_update(q, state, action, target, jnp.float32(0.5), mode="max")
 
 
+def test_count_alpha_keeps_rare_cells_at_the_sample_average() -> None:
+    """With visits, a cell moves at least n/(visits+1+n) of the way; busy cells keep alpha."""
+    q = jnp.array([[0.0, 10.0], [2.0, 3.0]])
+    state = jnp.array([0, 0, 1])
+    action = jnp.array([1, 1, 0])
+    target = jnp.array([13.0, 17.0, 6.0])
+    visits = jnp.array([[0, 2], [1000, 0]], dtype=jnp.int32)
+    alpha = jnp.float32(0.01)
+    new, _ = td_update(q, state, action, target, alpha, visits=visits)
+    want = np.array(q)
+    # (0, 1): 2 earlier updates plus the initial value = 3 samples of mean 10; two new
+    # samples of mean 15 make the 5-sample average 12.
+    want[0, 1] = (3 * 10.0 + 13.0 + 17.0) / 5
+    # (1, 0): after 1000 updates the sample-average rate 1/1002 is below alpha.
+    want[1, 0] = 2.0 + 0.01 * (6.0 - 2.0)
+    np.testing.assert_allclose(np.asarray(new), want, rtol=1e-6)
+    plain, _ = td_update(q, state, action, target, alpha)
+    assert float(plain[0, 1]) == pytest.approx(10.0 + (1 - 0.99**2) * 5.0)
+
+
 def test_single_transition_is_paper_eq5() -> None:
     """One transition reproduces Q += alpha [r + gamma max Q(s') - Q]."""
     q = jnp.array([[0.5, 1.0], [2.0, 4.0]])

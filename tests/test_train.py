@@ -74,6 +74,9 @@ def test_cli_smoke_writes_outputs(tmp_path) -> None:
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 4 and all("epsilon" in json.loads(x) for x in lines)
     assert json.loads((out / "config.json").read_text())["num_envs"] == 8
+    # 800 transitions cannot train a good table: the run points at the measured flags.
+    assert summary["greedy_success_rate"] < 0.95
+    assert "greedy success below 0.95" in proc.stdout
 
 
 @pytest.mark.parametrize(
