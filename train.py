@@ -50,16 +50,17 @@ def main(argv: list[str] | None = None) -> int:
         f"train {summary['train_s']:.1f}s, {summary['sps']:,.0f} steps/s)"
     )
     if "greedy_success_rate" in summary:
-        n = summary["greedy_episodes"]
+        line = (
+            f"greedy success {summary['greedy_success_rate']:.2f} over "
+            f"{summary['greedy_episodes']} fresh episodes"
+        )
         if "greedy_success_rate_last_table" in summary:
-            print(
-                f"greedy success {summary['greedy_success_rate']:.2f} over {n} fresh episodes: "
-                f"the selected table (env step {summary['selected_env_step']:,}, selection "
+            line += (
+                f": the selected table (env step {summary['selected_env_step']:,}, selection "
                 f"score {summary['selection_score']:.2f}); the last table "
                 f"{summary['greedy_success_rate_last_table']:.2f}"
             )
-        else:
-            print(f"greedy success {summary['greedy_success_rate']:.2f} over {n} fresh episodes")
+        print(line)
         if summary["greedy_success_rate"] < GREEDY_TARGET:
             print(
                 f"greedy success below {GREEDY_TARGET:.2f}: README.md (Quickstart) and "
