@@ -36,6 +36,7 @@ RESUMABLE_FIELDS: frozenset[str] = frozenset(
         "resume",
         "ckpt_every",
         "balance_seconds",
+        "devices",
     }
 )
 
@@ -64,6 +65,11 @@ class TrainConfig:
         "Q-tables learned side by side, each from --num-envs / --tables of the environments; "
         "the policy is their majority vote (1 = one table, as in the paper; docs/learning.md)",
         default=4,
+    )
+    devices: int = _help(
+        "host CPU devices (cores) the envs and tables are sharded over, bit-identical to one; "
+        "0: one per core, the largest divisor of --tables that fits (mjxpend/cores.py)",
+        default=0,
     )
     ckpt_every: int = _help("save a checkpoint every this many chunks", default=20)
     eps_min: float | None = _help(
@@ -194,6 +200,16 @@ def validate(config: TrainConfig) -> TrainConfig:
         (
             config.tables > 0 and config.num_envs % config.tables == 0,
             f"--num-envs {config.num_envs} must be a multiple of --tables {config.tables}",
+        ),
+        (config.devices >= 0, f"--devices must be 0 (one per core) or more, got {config.devices}"),
+        (
+            config.devices == 0 or config.tables % config.devices == 0,
+            f"--devices {config.devices} must divide --tables {config.tables} (each device "
+            "holds whole tables)",
+        ),
+        (
+            config.devices == 0 or config.num_envs % config.devices == 0,
+            f"--num-envs {config.num_envs} must be a multiple of --devices {config.devices}",
         ),
         (config.ckpt_every > 0, f"--ckpt-every must be positive, got {config.ckpt_every}"),
         (config.keep_checkpoints > 0, "--keep-checkpoints must be positive"),

@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import socket
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -31,19 +31,38 @@ from jax.sharding import PartitionSpec as P
 from mjxpend.cli import build_parser, config_from_args, fail
 from mjxpend.config import ConfigError, TrainConfig, validate
 from mjxpend.env import make_params
-from mjxpend.trainer import StepLog, TrainState, hyper_from_config, make_train
+from mjxpend.trainer import StepLog, TrainState, hyper_from_config, make_train, tables_per_shard
 
 AXIS = "envs"
+# Host devices per shard in one process: one runs the shard, one keeps a pool thread free.
+DEVICES_PER_SHARD = 2
 
 
-def specs(template: TrainState) -> TrainState:
-    """Partition specs: env states split over the axis, everything else replicated."""
+def specs(template: TrainState, config: TrainConfig, shards: int) -> TrainState:
+    """Partition specs: per-env state (and history) split over the axis, and the tables
+    too when every shard holds whole tables of its own; the rest replicated."""
     specs_ = jax.tree.map(lambda _: P(), template)
-    return specs_.replace(env_state=jax.tree.map(lambda _: P(AXIS), template.env_state))
+    per_env = jax.tree.map(lambda _: P(AXIS), template.env_state)
+    specs_ = specs_.replace(env_state=per_env)
+    if template.history is not None:  # (n, B) windows: envs on the second axis
+        specs_ = specs_.replace(history=jax.tree.map(lambda _: P(None, AXIS), template.history))
+    if tables_per_shard(config, shards):
+        rows = P(AXIS)
+        specs_ = specs_.replace(q=rows, visits=rows, avg_q=rows, best_q=rows)
+    return specs_
+
+
+def log_specs() -> StepLog:
+    """Partition specs of a chunk's per-step log: envs on the second axis."""
+    per_env = P(None, AXIS)
+    return StepLog(done=per_env, returns=per_env, fault=per_env, epsilon=P(), alpha=P())
 
 
 def make_sharded(config: TrainConfig, mesh: Mesh):
-    """(init(seed), chunk(ts, hyper)) jitted over ``mesh``; seed is an int32 array."""
+    """(init(seed), chunk(ts, hyper), params, state specs) jitted over ``mesh``.
+
+    ``seed`` is an int32 array.
+    """
     shards = mesh.devices.size
     # Host (numpy) constants: a closed-over device array would be committed to one
     # process's device, which multi-process jit refuses.
@@ -53,8 +72,7 @@ def make_sharded(config: TrainConfig, mesh: Mesh):
     trainer = make_train(config, params=params, axis_name=AXIS, num_shards=shards)
     # Axis primitives need the mesh, so take the state's structure from an unsharded twin.
     twin = make_train(config, params=trainer.params)
-    ts_spec = specs(jax.eval_shape(twin.init, jax.random.key(0)))
-    log_spec = StepLog(done=P(None, AXIS), returns=P(None, AXIS), epsilon=P(), alpha=P())
+    ts_spec = specs(jax.eval_shape(twin.init, jax.random.key(0)), config, shards)
 
     def init(seed: jax.Array) -> TrainState:
         return trainer.init(jax.random.key(seed))
@@ -68,12 +86,17 @@ def make_sharded(config: TrainConfig, mesh: Mesh):
             trainer.chunk,
             mesh=mesh,
             in_specs=(ts_spec, jax.tree.map(lambda _: P(), hyper_from_config(config))),
-            out_specs=(ts_spec, log_spec),
+            out_specs=(ts_spec, log_specs()),
             check_vma=False,
         ),
         donate_argnums=0,
     )
-    return init_fn, chunk_fn, trainer.params
+    return init_fn, chunk_fn, trainer.params, ts_spec
+
+
+def place(mesh: Mesh, tree: Any, spec: Any) -> Any:
+    """Host (or single-device) arrays laid out over ``mesh`` as ``spec`` says."""
+    return jax.device_put(tree, jax.tree.map(lambda p: NamedSharding(mesh, p), spec))
 
 
 def replicated(mesh: Mesh, value: np.ndarray) -> jax.Array:
@@ -90,7 +113,7 @@ def host(x: jax.Array) -> np.ndarray:
 
 def train_sharded(config: TrainConfig, mesh: Mesh) -> dict:
     """Run ``config.num_chunks`` chunks sharded over ``mesh``; return final figures."""
-    init_fn, chunk_fn, _ = make_sharded(config, mesh)
+    init_fn, chunk_fn, _, _ = make_sharded(config, mesh)
     hyper = jax.tree.map(lambda x: replicated(mesh, np.asarray(x)), hyper_from_config(config))
     seed = replicated(mesh, np.int32(config.seed))
     # Compile everything before the first collective and meet at a barrier: gloo gives
@@ -191,15 +214,10 @@ def main(argv: list[str] | None = None) -> int:
             initialization_timeout=max(1, round(timeout)),
         )
     devices = jax.devices()
-    forced = jax.process_count() == 1 and len(devices) > 1 and devices[0].platform == "cpu"
-    if forced and not os.environ.get("MJXPEND_ALLOW_FORCED_DEVICES"):
-        # Measured: 256 envs of model2 over 2 forced host devices compiled, then hung
-        # (no CPU use) past a 300 s timeout; 16 envs happened to finish. Refuse, not hang.
-        fail(
-            "sharding over forced host CPU devices (--xla_force_host_platform_device_count) "
-            "hangs at run time with MJX; run one process per device instead "
-            "(--coordinator/--num-processes/--process-id)"
-        )
+    if jax.process_count() == 1 and devices[0].platform == "cpu":
+        # Host devices of one process share a thread pool: leave half of them idle, or
+        # MJX's batched Cholesky can wait forever for a thread (mjxpend/cores.py).
+        devices = devices[: max(1, len(devices) // DEVICES_PER_SHARD)]
     if config.num_envs % len(devices):
         fail(f"--num-envs {config.num_envs} must be divisible by {len(devices)} devices")
     mesh = Mesh(np.array(devices), (AXIS,))

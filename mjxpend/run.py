@@ -12,12 +12,12 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from jax.sharding import Mesh
 from tqdm import tqdm
 
-from mjxpend import checkpoint, metrics
+from mjxpend import checkpoint, cores, distributed, metrics
 from mjxpend.checkpoint import prepare_dir
 from mjxpend.config import ConfigError, TrainConfig, config_diff, validate
 from mjxpend.evaluate import (
@@ -28,7 +28,7 @@ from mjxpend.evaluate import (
     greedy_summary,
     success_rate,
 )
-from mjxpend.trainer import Trainer, TrainState, hyper_from_config, make_train, policy_table
+from mjxpend.trainer import TrainState, hyper_from_config, make_train, policy_table
 
 # Selection evaluations draw their own starts: the final evaluation stays independent.
 SELECT_SEED_OFFSET = 20_011
@@ -187,14 +187,15 @@ def select_best(
     same starts as an uninterrupted one.
     """
     key = jax.random.fold_in(jax.random.key(seed + SELECT_SEED_OFFSET), chunk)
-    table = ts.q if table is None else table
+    # On the host: a table sharded over devices (cores.py) evaluates on one like any other.
+    table = np.asarray(ts.q if table is None else table)  # (K * S, 2)
     score = float(success_rate(np.asarray(evaluate(table, key)), max_steps))
     if score >= float(ts.best_score):
-        # Copies: the chunk donates its input, and two fields may not share one buffer.
+        # A fresh buffer laid out as the state's own: the chunk donates its input.
         ts = ts.replace(
-            best_q=jnp.copy(table),
-            best_score=jnp.float32(score),
-            best_env_step=jnp.int32(int(ts.env_steps)),
+            best_q=jax.device_put(table, ts.best_q.sharding),
+            best_score=jax.device_put(np.float32(score), ts.best_score.sharding),
+            best_env_step=jax.device_put(np.int32(int(ts.env_steps)), ts.best_env_step.sharding),
         )
     return ts, score
 
@@ -210,13 +211,56 @@ class Progress:
     interrupted: int | None = None  # the signal that stopped the run
 
 
+@dataclasses.dataclass(frozen=True)
+class Programs:
+    """The run's training functions, on one device or sharded over a mesh (``cores``)."""
+
+    params: Any
+    init: Callable[[], TrainState]  # the fresh state of the config's seed
+    chunk: Callable[[TrainState, Any], tuple[TrainState, Any]]  # jitted, donates its state
+    template: TrainState  # shapes of a state (global shapes when sharded)
+    place: Callable[[Any], Any]  # host arrays (a restored state, the hyperparameters) onto it
+    shards: int
+
+
+def make_programs(config: TrainConfig, mesh: Mesh | None) -> Programs:
+    """Init and chunk for ``config``: plain jit on one device, ``shard_map`` over ``mesh``."""
+    if mesh is None:
+        trainer = make_train(config)
+        return Programs(
+            params=trainer.params,
+            init=lambda: jax.jit(trainer.init)(jax.random.key(config.seed)),
+            chunk=jax.jit(trainer.chunk, donate_argnums=0),
+            template=jax.eval_shape(trainer.init, jax.random.key(config.seed)),
+            place=lambda tree: tree,
+            shards=1,
+        )
+    init_fn, chunk_fn, params, spec = distributed.make_sharded(config, mesh)
+    template = jax.eval_shape(make_train(config, params=params).init, jax.random.key(0))
+
+    def place(tree: Any) -> Any:
+        if isinstance(tree, TrainState):
+            return distributed.place(mesh, tree, spec)
+        return distributed.place(mesh, tree, jax.tree.map(lambda _: distributed.P(), tree))
+
+    return Programs(
+        params=jax.tree.map(jax.numpy.asarray, params),  # host constants -> device 0, for eval
+        init=lambda: init_fn(distributed.replicated(mesh, np.int32(config.seed))),
+        chunk=chunk_fn,
+        template=template,
+        place=place,
+        shards=mesh.devices.size,
+    )
+
+
 def restore_or_init(
-    config: TrainConfig, out: Path, trainer: Trainer
+    config: TrainConfig, out: Path, programs: Programs
 ) -> tuple[TrainState, ocp.CheckpointManager]:
     """The state to train from (the newest good checkpoint, or fresh) and its manager.
 
     Refuses a directory that holds checkpoints without ``--resume`` and a resume whose
     config differs from the checkpoint's; resuming drops metrics past the checkpoint.
+    A checkpoint holds global arrays, so a run resumes on any number of devices.
     """
     metrics_path = out / "metrics.jsonl"
     mngr = checkpoint.manager(out, keep=config.keep_checkpoints)
@@ -229,7 +273,7 @@ def restore_or_init(
     if not (config.resume and have_ckpt):
         if config.resume:
             print(f"no checkpoint in {config.ckpt_dir}; starting fresh", file=sys.stderr)
-        ts = jax.jit(trainer.init)(jax.random.key(config.seed))
+        ts = programs.init()
         metrics_path.write_text("")
         return ts, mngr
     saved, flat, step, warnings = checkpoint.load(out, fallback=True)
@@ -245,8 +289,7 @@ def restore_or_init(
             "--resume config does not match the checkpoint in "
             f"{config.ckpt_dir}: {', '.join(diff)} differ"
         )
-    template = jax.eval_shape(trainer.init, jax.random.key(config.seed))
-    ts = checkpoint.unflatten_state(flat, template)
+    ts = programs.place(checkpoint.unflatten_state(flat, programs.template))
     metrics.truncate_after(metrics_path, int(ts.iteration))
     print(f"resumed from step {step} ({int(ts.env_steps):,} env steps)", file=sys.stderr)
     return ts, mngr
@@ -415,16 +458,18 @@ def _run_locked(
     config: TrainConfig, out: Path, stop: StopFlag, progress: bool, final_eval: int
 ) -> dict:
     t_start = time.perf_counter()
-    trainer = make_train(config)
-    hyper = hyper_from_config(config)
-    ts, mngr = restore_or_init(config, out, trainer)
+    programs = make_programs(config, cores.training_mesh(config))
+    hyper = programs.place(hyper_from_config(config))
+    ts, mngr = restore_or_init(config, out, programs)
     checkpoint.write_json_atomic(out / "config.json", dataclasses.asdict(config))
 
-    print("compiling the training chunk", file=sys.stderr, flush=True)
+    where = f" over {programs.shards} CPU devices" if programs.shards > 1 else ""
+    print(f"compiling the training chunk{where}", file=sys.stderr, flush=True)
     t_compile = time.perf_counter()
-    chunk_fn = jax.jit(trainer.chunk, donate_argnums=0).lower(ts, hyper).compile()
+    chunk_fn = programs.chunk.lower(ts, hyper).compile()
     compile_s = time.perf_counter() - t_compile
-    select_eval = make_greedy_eval(config, trainer.params, config.select_episodes)
+    params = programs.params
+    select_eval = make_greedy_eval(config, params, config.select_episodes)
     ts, prog = train_chunks(
         config, ts, chunk_fn, hyper, select_eval, mngr, out, t_start, progress, stop
     )
@@ -434,9 +479,10 @@ def _run_locked(
         "compile_s": compile_s,
     }
     summary = summarize_run(config, ts, prog, timings)
+    summary["devices"] = programs.shards
     if final_eval and prog.interrupted is None:
         try:
-            summary.update(_final_scores(config, trainer.params, ts, final_eval))
+            summary.update(_final_scores(config, params, ts, final_eval))
         except StoppedBySignalError as err:  # the checkpoint is saved: skip only the evaluation
             summary["interrupted"] = signal.Signals(err.signum).name
             print(f"\n{err}: final evaluation skipped", file=sys.stderr, flush=True)
@@ -450,6 +496,7 @@ def _final_scores(config: TrainConfig, params: Any, ts: TrainState, episodes: in
     t_eval = time.perf_counter()
     policy_q = ts.best_q if config.select_every else policy_table(config, ts)
     tables = [policy_q, ts.q] if config.select_every else [policy_q]
+    tables = [np.asarray(q) for q in tables]  # (K * S, 2) each, gathered from every device
     out, *last = final_evaluation(config, params, tables, episodes)
     if last:
         (last_table,) = last

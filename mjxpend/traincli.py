@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from mjxpend import cores
 from mjxpend.checkpoint import CheckpointError
 from mjxpend.cli import EXIT_USAGE, Parser, build_parser, config_from_args, fail
 from mjxpend.config import ConfigError, TrainConfig, validate
@@ -122,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
             plot(results, Path(config.ckpt_dir) / "sweep.png")
             print_sweep(config)
             return 0
+        # Before anything starts JAX: the host devices of every core (cores.py).
+        cores.request_host_devices(cores.shards_for(config, cores.usable_cores()))
         summary = run(config)
     except (ConfigError, CheckpointError) as err:
         fail(str(err), EXIT_USAGE)

@@ -91,6 +91,7 @@ class StepLog:
 
     done: jax.Array  # (B,) bool
     returns: jax.Array  # (B,) return of the episode that ended, else 0
+    fault: jax.Array  # (B,) bool, the physics step failed (the env was reset)
     epsilon: jax.Array  # ()
     alpha: jax.Array  # ()
 
@@ -128,6 +129,16 @@ def schedules(config: TrainConfig) -> tuple[Callable, Callable]:
         return hyper.alpha_min + (1.0 - hyper.alpha_min) * alpha_shape(t)
 
     return epsilon, alpha
+
+
+def tables_per_shard(config: TrainConfig, num_shards: int) -> bool:
+    """Whether each of ``num_shards`` shards holds whole tables, learned by its own envs only.
+
+    Env e learns into table e // (B / K) alone, so when the shards split the K tables
+    evenly every table lives on the shard that steps its envs, and no TD sum crosses
+    shards; otherwise every shard holds all tables and the sums are ``psum``-ed.
+    """
+    return num_shards > 1 and config.tables % num_shards == 0
 
 
 def policy_table(config: TrainConfig, ts: TrainState) -> jax.Array:
@@ -267,10 +278,14 @@ def make_train(
     if n_envs % num_shards:
         raise ValueError(f"num_envs {n_envs} is not divisible by {num_shards} shards")
     n_local = n_envs // num_shards
+    own_tables = axis_name is not None and tables_per_shard(config, num_shards)
+    # With own tables a shard holds only its K / D tables, indexed from its first row.
+    rows = config.table_rows // num_shards if own_tables else config.table_rows
     epsilon_fn, alpha_fn = schedules(config)
     cells = jax.vmap(lambda o: discretize(o, bins, ranges))
     # Env e learns into table e // (B / tables): its cells start at that table's first row.
-    table_offset = (jnp.arange(n_envs) // (n_envs // config.tables)) * config.n_states  # (B,)
+    envs_per_table = n_envs // config.tables
+    table_offset = (jnp.arange(n_envs) // envs_per_table) * config.n_states  # (B,)
 
     def local(x: jax.Array) -> jax.Array:
         """This shard's slice of a per-env array built for the whole batch."""
@@ -279,8 +294,8 @@ def make_train(
         return x[jax.lax.axis_index(axis_name) * n_local + jnp.arange(n_local)]
 
     def gather(x: jax.Array) -> jax.Array:
-        """Per-env values of every shard, in global env order."""
-        return x if axis_name is None else jax.lax.all_gather(x, axis_name, tiled=True)
+        """Per-env values (T, B_local) of every shard, in global env order (T, B)."""
+        return x if axis_name is None else jax.lax.all_gather(x, axis_name, axis=1, tiled=True)
 
     def reduce(x: jax.Array) -> jax.Array:
         return x if axis_name is None else jax.lax.psum(x, axis_name)
@@ -290,8 +305,10 @@ def make_train(
         return jax.tree.map(jnp.asarray, params)
 
     def batch_cells(obs: jax.Array) -> jax.Array:
-        """Row of each env's own table (B,) for observations (B, 4)."""
-        return local(table_offset) + cells(obs)
+        """Row of each env's own table (B_local,) for observations (B_local, 4)."""
+        # A shard's first env opens its first table, so the local offsets are table_offset's.
+        offset = table_offset[:n_local] if own_tables else local(table_offset)
+        return offset + cells(obs)
 
     def init(key: jax.Array) -> TrainState:
         k_env, k_train = jax.random.split(key)
@@ -299,10 +316,10 @@ def make_train(
             local(jax.random.split(k_env, n_envs)), env_params()
         )
         zero = jnp.zeros((), jnp.int32)
-        q = jnp.full((config.table_rows, 2), config.q_start, jnp.float32)
+        q = jnp.full((rows, 2), config.q_start, jnp.float32)
         return TrainState(
             q=q,
-            visits=jnp.zeros((config.table_rows, 2), jnp.int32),
+            visits=jnp.zeros((rows, 2), jnp.int32),
             env_state=env_state,
             key=k_train,
             iteration=zero,
@@ -341,37 +358,68 @@ def make_train(
             alpha,
             mask=batch.keep,
             mode=config.batch_update,
-            reduce=reduce,
+            reduce=None if own_tables or axis_name is None else reduce,
             visits=ts.visits if config.count_alpha else None,
         )
         done = nxt.terminated | nxt.truncated  # (B,)
         returns = criterion_return(nxt.episode_length, nxt.terminated, config.criterion_steps)
         returns = jnp.where(done, returns, 0.0)  # (B,)
-        all_done = gather(done)  # (B_global,)
-        recent, first = update_recent(
-            ts.recent, ts.episodes, all_done, gather(returns), config.solved_return
-        )
-        newly = (first > 0) & ~ts.solved
-        env_steps = ts.env_steps + n_envs
         ts = ts.replace(
             q=q,
             visits=ts.visits + count,
             env_state=nxt,
             key=key,
             iteration=ts.iteration + 1,
-            env_steps=env_steps,
-            episodes=ts.episodes + jnp.sum(all_done).astype(jnp.int32),
-            recent=recent,
-            solved=ts.solved | newly,
-            solved_at_episode=jnp.where(newly, first, ts.solved_at_episode),
-            solved_at_step=jnp.where(newly, env_steps, ts.solved_at_step),
-            physics_faults=ts.physics_faults + jnp.sum(gather(nxt.physics_fault)).astype(jnp.int32),
+            env_steps=ts.env_steps + n_envs,
             history=history,
         )
-        return ts, StepLog(done=done, returns=returns, epsilon=eps, alpha=alpha)
+        log = StepLog(done=done, returns=returns, fault=nxt.physics_fault, epsilon=eps, alpha=alpha)
+        return ts, log
+
+    def count_episodes(ts: TrainState, log: StepLog, start_steps: jax.Array) -> TrainState:
+        """The chunk's completed episodes, step by step in env order, into the window.
+
+        Done once per chunk, after the scan: sharded, the episodes of every shard cross
+        the axis in one gather per chunk instead of one per step.
+        """
+        done, returns = gather(log.done), gather(log.returns)  # (T, B)
+        steps = start_steps + n_envs * (1 + jnp.arange(done.shape[0], dtype=jnp.int32))  # (T,)
+
+        def one_step(ts: TrainState, x: tuple[jax.Array, ...]) -> tuple[TrainState, None]:
+            done_t, returns_t, env_steps = x
+            recent, first = update_recent(
+                ts.recent, ts.episodes, done_t, returns_t, config.solved_return
+            )
+            newly = (first > 0) & ~ts.solved
+            return ts.replace(
+                episodes=ts.episodes + jnp.sum(done_t).astype(jnp.int32),
+                recent=recent,
+                solved=ts.solved | newly,
+                solved_at_episode=jnp.where(newly, first, ts.solved_at_episode),
+                solved_at_step=jnp.where(newly, env_steps, ts.solved_at_step),
+            ), None
+
+        ts, _ = jax.lax.scan(one_step, ts, (done, returns, steps))
+        faults = jnp.sum(gather(log.fault)).astype(jnp.int32)
+        return ts.replace(physics_faults=ts.physics_faults + faults)
+
+    def shift_history(ts: TrainState, sign: int) -> TrainState:
+        """Move the history's cells between global rows (the state) and this shard's rows.
+
+        The state keeps global rows, so a checkpoint resumes on any number of shards;
+        inside the chunk a shard indexes its own block of tables from row 0.
+        """
+        if not own_tables or ts.history is None:
+            return ts
+        base = sign * jax.lax.axis_index(axis_name) * rows
+        h = ts.history
+        return ts.replace(history=h.replace(state=h.state + base, next_state=h.next_state + base))
 
     def chunk(ts: TrainState, hyper: Hyper) -> tuple[TrainState, StepLog]:
+        start_steps = ts.env_steps
+        ts = shift_history(ts, -1)
         ts, log = jax.lax.scan(lambda c, _: iteration(c, hyper), ts, None, config.chunk_iters)
+        ts = count_episodes(shift_history(ts, 1), log, start_steps)
         if config.average_chunks:
             ts = ts.replace(avg_q=ts.avg_q + (ts.q - ts.avg_q) / config.average_chunks)
         return ts, log

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import socket
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-from helpers import ROOT
+from helpers import MJX_TIMEOUT_S, ROOT
 
 FLAGS = ["--robot", "model1", "--chunk-iters", "25", "--total-steps", "8000"]
 
@@ -54,12 +53,54 @@ def test_two_processes_match_one_process(tmp_path) -> None:
     np.testing.assert_allclose(two, one, atol=1e-5)
 
 
-def test_forced_host_devices_are_refused_not_hung(tmp_path) -> None:
-    """Forced host CPU devices hung at run time (256 envs): the CLI refuses them clearly."""
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    env.pop("MJXPEND_ALLOW_FORCED_DEVICES", None)
-    forced = _run(["--num-envs", "16"], env=env)
-    _, err = forced.communicate(timeout=120)
-    assert forced.returncode == 2
-    lines = [x for x in err.strip().splitlines() if x.startswith("error:")]
-    assert len(lines) == 1 and "forced host CPU devices" in lines[0]
+# One process with 4 host CPU devices (as train.py makes them): the trainer sharded over
+# 2 and over 4 of them, against the same trainer on one device. n_step 3 keeps a history
+# window, 4 tables let every shard hold its own.
+SHARDED_VS_ONE = """
+import jax, numpy as np
+jax.config.update("jax_num_cpu_devices", 4)
+from jax.sharding import Mesh
+from mjxpend import checkpoint, distributed
+from mjxpend.config import TrainConfig
+from mjxpend.env import EnvConfig
+from mjxpend.trainer import hyper_from_config, make_train
+cfg = TrainConfig(env=EnvConfig(robot="model1"), num_envs=8, tables=4, n_step=3,
+                  chunk_iters=25, average_chunks=4, eps_decay_steps=2000)
+hyper = hyper_from_config(cfg)
+one = make_train(cfg)
+chunk = jax.jit(one.chunk)
+ts = jax.jit(one.init)(jax.random.key(0))
+for _ in range(3):
+    ts, _ = chunk(ts, hyper)
+ref = checkpoint.flatten_state(ts)
+assert int(ts.episodes) > 0 and np.any(ref["q"] != cfg.q_start)
+for d in (2, 4):
+    mesh = Mesh(np.array(jax.devices()[:d]), (distributed.AXIS,))
+    init_fn, chunk_fn, _, spec = distributed.make_sharded(cfg, mesh)
+    h = distributed.place(mesh, hyper, jax.tree.map(lambda _: distributed.P(), hyper))
+    st = init_fn(distributed.replicated(mesh, np.int32(0)))
+    st, _ = chunk_fn(st, h)
+    # A checkpoint's global arrays resume on another device count: 1 chunk here, 2 on one.
+    saved = checkpoint.flatten_state(st)
+    single = checkpoint.unflatten_state(saved, jax.eval_shape(one.init, jax.random.key(0)))
+    for _ in range(2):
+        single, _ = chunk(single, hyper)
+    for _ in range(2):
+        st, _ = chunk_fn(st, h)
+    assert st.q.sharding.spec == distributed.P(distributed.AXIS), st.q.sharding
+    for name, got in (("sharded", st), ("resumed on one device", single)):
+        flat = checkpoint.flatten_state(got)
+        bad = [k for k in ref if not np.array_equal(flat[k], ref[k])]
+        assert not bad, (d, name, bad)
+print("identical")
+"""
+
+
+def test_sharded_trainer_is_bit_identical_to_one_device() -> None:
+    """The default every-core training (cores.py) learns exactly what one device learns."""
+    out = subprocess.run(
+        [sys.executable, "-c", SHARDED_VS_ONE],
+        cwd=ROOT, capture_output=True, text=True, timeout=MJX_TIMEOUT_S * 3,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().endswith("identical")

@@ -1,0 +1,84 @@
+"""Every core in one process: the training batch sharded over host CPU devices.
+
+XLA:CPU runs one program on one core at this batch size (an op is split across threads
+only when it is far larger), so ``train.py`` asks JAX for several host CPU devices and
+shards the environments over them (``distributed.make_sharded``): each device steps its
+envs and holds the Q-tables they learn into (``trainer.tables_per_shard``), so no TD
+sum crosses devices and the result is bit-identical to one device.
+
+Twice as many host devices are created as the mesh uses: MJX's constraint solver calls
+jaxlib's batched Cholesky, which splits a large batch (> 64 envs) over the thread pool
+the devices share and waits for the pieces; with every pool thread busy running one
+device's program that wait never ends (a gdb stack of the hang is in
+``benchmarks/README.md``). Spare devices keep spare threads.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+from jax.sharding import Mesh
+
+from mjxpend.config import ConfigError, TrainConfig
+from mjxpend.distributed import AXIS, DEVICES_PER_SHARD
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def shards_for(config: TrainConfig, cores: int) -> int:
+    """Shards ``config`` asks for: ``--devices``, or with 0 the most that fit ``cores``.
+
+    A shard holds whole tables and a whole share of the envs, so the automatic choice is
+    the largest divisor of ``--tables`` (and of ``--num-envs``) not above ``cores``.
+    """
+    if config.devices:
+        return config.devices
+    fits = [d for d in range(1, cores + 1) if config.tables % d == 0 and config.num_envs % d == 0]
+    return max(fits)
+
+
+def request_host_devices(shards: int) -> bool:
+    """Ask JAX for the host devices ``shards`` shards need; False once JAX has started.
+
+    Must run before the first JAX computation of the process (``train.py`` calls it
+    right after parsing its flags); later, the device count is fixed and the run uses
+    what there is.
+    """
+    if shards <= 1:
+        return True
+    try:
+        jax.config.update("jax_num_cpu_devices", DEVICES_PER_SHARD * shards)
+    except RuntimeError:  # the backend is up: too late to change the device count
+        return False
+    return True
+
+
+def training_mesh(config: TrainConfig) -> Mesh | None:
+    """The 1-D mesh the run shards over, or None for one device (GPU, or one shard).
+
+    An explicit ``--devices`` the process cannot provide is a ``ConfigError``; the
+    automatic choice settles for the devices there are.
+    """
+    if jax.default_backend() != "cpu":
+        return None  # one accelerator already runs the whole batch in parallel
+    shards = shards_for(config, usable_cores())
+    available = len(jax.devices("cpu"))
+    if config.devices and available < shards:
+        raise ConfigError(
+            f"--devices {config.devices} needs {DEVICES_PER_SHARD * shards} host CPU devices "
+            f"and this process has {available}: set it before JAX starts (train.py does), "
+            "or pass --devices 1"
+        )
+    if not config.devices:
+        shards = max(d for d in range(1, shards + 1) if shards % d == 0 and d <= available)
+    if shards <= 1:
+        return None
+    return Mesh(np.array(jax.devices("cpu")[:shards]), (AXIS,))
