@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig
@@ -160,6 +162,34 @@ def greedy_lengths(
 
     def lengths(q: jax.Array, key: jax.Array) -> jax.Array:
         return rollout(greedy_policy(q, bins, ranges), params, key, episodes, steps).length
+
+    return lengths
+
+
+def greedy_lengths_sharded(
+    config: TrainConfig, params: envlib.EnvParams, episodes: int, steps: int, mesh: Mesh
+) -> GreedyEval:
+    """``greedy_lengths`` with the episodes split over ``mesh`` (1-D): one share per device.
+
+    The same starts (``split(key, episodes)``) and the same episodes as on one device;
+    ``episodes`` must be a multiple of the mesh size.
+    """
+    bins, ranges = tuple(config.bins), jnp.asarray(config.obs_range)
+    axis = mesh.axis_names[0]
+    host = jax.tree.map(np.asarray, params)  # constants, not arrays committed to one device
+
+    def share(q: jax.Array, keys: jax.Array) -> jax.Array:
+        policy = greedy_policy(q, bins, ranges)
+        here = jax.tree.map(jnp.asarray, host)
+        return jax.vmap(lambda k: episode(policy, here, k, steps).length)(keys)
+
+    # MJX's internal conds mix per-shard and replicated values; skip the vma type check.
+    spread = jax.shard_map(
+        share, mesh=mesh, in_specs=(P(), P(axis)), out_specs=P(axis), check_vma=False
+    )
+
+    def lengths(q: jax.Array, key: jax.Array) -> jax.Array:
+        return spread(q, jax.random.split(key, episodes))
 
     return lengths
 

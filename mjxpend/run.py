@@ -25,6 +25,7 @@ from mjxpend.evaluate import (
     GreedyEval,
     eval_key,
     greedy_lengths,
+    greedy_lengths_sharded,
     greedy_summary,
     success_rate,
 )
@@ -129,13 +130,20 @@ def _chunk_record(ts: TrainState, log: Any, chunk: int, sps: float, wall: float)
 
 
 def make_greedy_eval(
-    config: TrainConfig, params: Any, episodes: int, steps: int | None = None
+    config: TrainConfig,
+    params: Any,
+    episodes: int,
+    steps: int | None = None,
+    mesh: Mesh | None = None,
 ) -> GreedyEval:
     """Jitted ``(q, key) -> episode lengths (E,)`` of the greedy table; compiles once.
 
-    The horizon is ``steps``, by default the paper's episode (``criterion_steps``).
+    The horizon is ``steps``, by default the paper's episode (``criterion_steps``). With
+    a ``mesh`` whose size divides ``episodes`` the episodes are split over its devices.
     """
     horizon = config.criterion_steps if steps is None else steps
+    if mesh is not None and episodes % mesh.devices.size == 0:
+        return jax.jit(greedy_lengths_sharded(config, params, episodes, horizon, mesh))
     return jax.jit(greedy_lengths(config, params, episodes, horizon))
 
 
@@ -145,7 +153,11 @@ def greedy_success(config: TrainConfig, max_steps: int, q: jax.Array, evaluate: 
 
 
 def final_evaluation(
-    config: TrainConfig, params: Any, tables: list[jax.Array], episodes: int
+    config: TrainConfig,
+    params: Any,
+    tables: list[jax.Array],
+    episodes: int,
+    mesh: Mesh | None = None,
 ) -> list[dict[str, Any]]:
     """Each policy table on the same fresh training starts (never selection's); one compile.
 
@@ -157,7 +169,7 @@ def final_evaluation(
     control_dt = float(params.control_dt)
     balance_steps = round(config.balance_seconds / control_dt)
     horizon = max(config.criterion_steps, balance_steps)
-    evaluate = make_greedy_eval(config, params, episodes, horizon)
+    evaluate = make_greedy_eval(config, params, episodes, horizon, mesh)
     results = []
     for q in tables:
         length = np.asarray(evaluate(q, eval_key(config.seed)))  # (E,) steps survived
@@ -220,7 +232,12 @@ class Programs:
     chunk: Callable[[TrainState, Any], tuple[TrainState, Any]]  # jitted, donates its state
     template: TrainState  # shapes of a state (global shapes when sharded)
     place: Callable[[Any], Any]  # host arrays (a restored state, the hyperparameters) onto it
-    shards: int
+    mesh: Mesh | None  # the devices it is sharded over; None: one device
+
+    @property
+    def shards(self) -> int:
+        """Devices the run is split over."""
+        return 1 if self.mesh is None else self.mesh.devices.size
 
 
 def make_programs(config: TrainConfig, mesh: Mesh | None) -> Programs:
@@ -233,7 +250,7 @@ def make_programs(config: TrainConfig, mesh: Mesh | None) -> Programs:
             chunk=jax.jit(trainer.chunk, donate_argnums=0),
             template=jax.eval_shape(trainer.init, jax.random.key(config.seed)),
             place=lambda tree: tree,
-            shards=1,
+            mesh=None,
         )
     init_fn, chunk_fn, params, spec = distributed.make_sharded(config, mesh)
     template = jax.eval_shape(make_train(config, params=params).init, jax.random.key(0))
@@ -249,7 +266,7 @@ def make_programs(config: TrainConfig, mesh: Mesh | None) -> Programs:
         chunk=chunk_fn,
         template=template,
         place=place,
-        shards=mesh.devices.size,
+        mesh=mesh,
     )
 
 
@@ -469,7 +486,7 @@ def _run_locked(
     chunk_fn = programs.chunk.lower(ts, hyper).compile()
     compile_s = time.perf_counter() - t_compile
     params = programs.params
-    select_eval = make_greedy_eval(config, params, config.select_episodes)
+    select_eval = make_greedy_eval(config, params, config.select_episodes, mesh=programs.mesh)
     ts, prog = train_chunks(
         config, ts, chunk_fn, hyper, select_eval, mngr, out, t_start, progress, stop
     )
@@ -482,7 +499,7 @@ def _run_locked(
     summary["devices"] = programs.shards
     if final_eval and prog.interrupted is None:
         try:
-            summary.update(_final_scores(config, params, ts, final_eval))
+            summary.update(_final_scores(config, params, ts, final_eval, programs.mesh))
         except StoppedBySignalError as err:  # the checkpoint is saved: skip only the evaluation
             summary["interrupted"] = signal.Signals(err.signum).name
             print(f"\n{err}: final evaluation skipped", file=sys.stderr, flush=True)
@@ -491,13 +508,15 @@ def _run_locked(
     return summary
 
 
-def _final_scores(config: TrainConfig, params: Any, ts: TrainState, episodes: int) -> dict:
+def _final_scores(
+    config: TrainConfig, params: Any, ts: TrainState, episodes: int, mesh: Mesh | None
+) -> dict:
     """The run's policy (and, with selection, its last table) on the final fresh episodes."""
     t_eval = time.perf_counter()
     policy_q = ts.best_q if config.select_every else policy_table(config, ts)
     tables = [policy_q, ts.q] if config.select_every else [policy_q]
     tables = [np.asarray(q) for q in tables]  # (K * S, 2) each, gathered from every device
-    out, *last = final_evaluation(config, params, tables, episodes)
+    out, *last = final_evaluation(config, params, tables, episodes, mesh)
     if last:
         (last_table,) = last
         out["greedy_success_rate_last_table"] = last_table["greedy_success_rate"]

@@ -92,10 +92,17 @@ for d in (2, 4):
         flat = checkpoint.flatten_state(got)
         bad = [k for k in ref if not np.array_equal(flat[k], ref[k])]
         assert not bad, (d, name, bad)
+    # The evaluation split over the same devices: the same starts, the same episodes.
+    from mjxpend.evaluate import eval_key, greedy_lengths, greedy_lengths_sharded
+    q = np.asarray(st.avg_q)
+    split = jax.jit(greedy_lengths_sharded(cfg, one.params, 4, 60, mesh))(q, eval_key(0))
+    whole = jax.jit(greedy_lengths(cfg, one.params, 4, 60))(q, eval_key(0))
+    assert np.array_equal(np.asarray(split), np.asarray(whole)), (split, whole)
 print("identical")
 """
 
 
+@pytest.mark.slow  # three compiles in a 4-device process: minutes under load
 def test_sharded_trainer_is_bit_identical_to_one_device() -> None:
     """The default every-core training (cores.py) learns exactly what one device learns."""
     out = subprocess.run(
