@@ -5,7 +5,9 @@ Measured side by side in one run, on the same robot MJCF and physics options:
 1. MJX physics: ``jit`` of a ``lax.scan`` over batched ``mjx.step`` (raw physics), and
    over batched ``mjxpend.env.step`` (control steps, with controller and auto-reset);
 2. the training step of ``train.py`` (act + physics + scatter update), ``Trainer.chunk``;
-3. the native peer: ``mujoco.mj_step`` from a Python loop, one env, numpy Q-learner;
+3. the native peers: ``mujoco.mj_step`` from a Python loop, one env, numpy Q-learner;
+   and the batched native trainer at the ratio batch size (``mujoco.rollout`` or an
+   ``MjData`` per env over a thread pool, vectorised numpy controller and Q-update);
 4. the CPU limit: ``mujoco.rollout`` with several threads, open loop, physics only;
 5. compile time of the training step and time-to-first-step with and without the
    JAX persistent compilation cache (fresh subprocesses), optionally time-to-solve.
@@ -16,6 +18,7 @@ python benchmarks/sps.py --json out.json --md out.md --plot out.png
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import select
@@ -34,7 +37,7 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 from mujoco import mjx
-from native_peer import NativePeer, PeerConsts, torso_pitch_np
+from native_peer import PHYSICS, NativePeer, NativeTrainer, PeerConsts, torso_pitch_np
 
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig
@@ -227,6 +230,32 @@ def bench_native_peer(env_config: EnvConfig, steps: int, repeats: int) -> dict[s
     }
 
 
+def bench_native_batched_peer(
+    env_config: EnvConfig, n: int, steps: int, repeats: int, physics: str, threads: int
+) -> dict[str, Any]:
+    """The batched native trainer (``NativeTrainer``) on ``n`` envs with ``train[]``'s config."""
+    config = TrainConfig(env=env_config, num_envs=n, chunk_iters=steps)
+    if n % config.tables:
+        # Tiny smoke batches (2 envs) cannot split into 4 tables; the peer validates.
+        config = dataclasses.replace(config, tables=1)
+    trainer = NativeTrainer(config, physics=physics, threads=threads)
+    times = common.time_calls(lambda: trainer.run(steps), repeats)
+    t = common.median(times)
+    return {
+        "num_envs": n,
+        "physics": physics,
+        "threads": threads,
+        "tables": config.tables,
+        "n_step": config.n_step,
+        "steps_per_call": steps,
+        "control_steps_per_s": n * steps / t,
+        "physics_steps_per_s": n * steps * env_config.substeps / t,
+        "times_s": times,
+        "episodes": trainer.episodes,
+        "physics_faults": trainer.physics_faults,
+    }
+
+
 def bench_rollout(
     mj_model: mujoco.MjModel,
     consts: PeerConsts,
@@ -368,13 +397,22 @@ def ratios(result: dict[str, Any], ref_n: int) -> dict[str, Any]:
             }
         )
     ref = _by_n(per_n, ref_n)
+    batched = result["native_batched_peer"]["control_steps_per_s"]
     return {
         "per_num_envs": per_n,
         "ratio_num_envs": ref_n,
         "ratio_train_vs_native_peer": ref["train_vs_native_peer"],
+        "ratio_train_vs_native_batched_peer": _by_n(result["train"], ref_n)["control_steps_per_s"]
+        / batched,
         "ratio_mjx_vs_rollout": ref["mjx_vs_rollout"],
         "ratio_mjx_procs_vs_rollout": ref["mjx_procs_vs_rollout"],
     }
+
+
+def _group_physics(runs: list[dict[str, Any]]) -> list[tuple[str, list[dict[str, Any]]]]:
+    """The batched peer's runs grouped by physics backend, in first-seen order."""
+    kinds = list(dict.fromkeys(r["physics"] for r in runs))
+    return [(k, [r for r in runs if r["physics"] == k]) for k in kinds]
 
 
 def to_markdown(result: dict[str, Any]) -> str:
@@ -429,8 +467,26 @@ def to_markdown(result: dict[str, Any]) -> str:
         f"{common.fmt(native['control_steps_per_s'])} control steps/s "
         f"({common.fmt(native['physics_steps_per_s'])} physics steps/s).",
         "",
+        "Native batched peer (NativeTrainer, numpy Q-learning, the training step's config), "
+        f"{result['native_batched_peer']['num_envs']} envs:",
+        "",
+        common.md_table(
+            ["physics", "threads", "control steps/s (each run)", "best"],
+            [
+                [
+                    physics,
+                    str(runs[0]["threads"]),
+                    ", ".join(common.fmt(r["control_steps_per_s"]) for r in runs),
+                    common.fmt(max(r["control_steps_per_s"] for r in runs)),
+                ]
+                for physics, runs in _group_physics(result["native_batched_peer"]["runs"])
+            ],
+        ),
+        "",
         f"**ratio_train_vs_native_peer** ({result['ratio_num_envs']} envs): "
         f"{result['ratio_train_vs_native_peer']:.2f}  ",
+        f"**ratio_train_vs_native_batched_peer** ({result['ratio_num_envs']} envs): "
+        f"{result['ratio_train_vs_native_batched_peer']:.2f}  ",
         f"**ratio_mjx_vs_rollout** ({result['ratio_num_envs']} envs): "
         f"{result['ratio_mjx_vs_rollout']:.2f}  ",
         f"**ratio_mjx_procs_vs_rollout** ({result['ratio_num_envs']} envs, "
@@ -513,6 +569,10 @@ def plot(result: dict[str, Any], path: str) -> None:
     native = result["native_peer"]
     ax_p.axhline(native["physics_steps_per_s"], ls="--", c="k", label="native peer (1 env)")
     ax_c.axhline(native["control_steps_per_s"], ls="--", c="k", label="native peer (1 env)")
+    nb = result["native_batched_peer"]
+    label = f"native batched peer ({nb['physics']}, {nb['threads']} thr)"
+    for ax, unit in ((ax_p, "physics"), (ax_c, "control")):
+        ax.plot([nb["num_envs"]], [nb[f"{unit}_steps_per_s"]], "kP", ms=9, label=label)
     for ax, title in ((ax_p, "physics steps/s"), (ax_c, "control steps/s")):
         ax.set_xscale("log", base=2)
         ax.set_yscale("log")
@@ -541,6 +601,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")
     p.add_argument("--native-steps", type=int, default=10_000, help="control steps per native call")
     p.add_argument("--rollout-threads", type=int, default=2)
+    p.add_argument(
+        "--native-batched-physics",
+        default=",".join(PHYSICS),
+        help="physics backends of the batched native peer, comma-separated; the fastest "
+        "is reported (default %(default)s)",
+    )
+    p.add_argument(
+        "--native-batched-threads",
+        type=int,
+        default=None,
+        help="threads of the batched native peer (default: --rollout-threads)",
+    )
     p.add_argument(
         "--procs",
         type=int,
@@ -577,6 +649,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.steps <= 0 or args.repeats <= 0 or args.native_steps <= 0:
         raise SystemExit("--steps, --repeats and --native-steps must be positive")
+    batched_physics = [p for p in args.native_batched_physics.split(",") if p]
+    if not batched_physics or any(p not in PHYSICS for p in batched_physics):
+        raise SystemExit(f"--native-batched-physics takes some of {','.join(PHYSICS)}")
     ns = sorted(set(args.num_envs))
     ref_n = args.ratio_num_envs if args.ratio_num_envs in ns else max(ns)
     if ref_n != args.ratio_num_envs:
@@ -595,6 +670,8 @@ def main(argv: list[str] | None = None) -> int:
             "repeats": args.repeats,
             "native_steps": args.native_steps,
             "rollout_threads": args.rollout_threads,
+            "native_batched_physics": batched_physics,
+            "native_batched_threads": args.native_batched_threads or args.rollout_threads,
             "procs": args.procs,
             "substeps": env_config.substeps,
             "timestep_s": float(opt.timestep),
@@ -614,6 +691,20 @@ def main(argv: list[str] | None = None) -> int:
 
     log("native peer")
     native_runs = [bench_native_peer(env_config, args.native_steps, args.repeats)]
+    batched_threads = args.native_batched_threads or args.rollout_threads
+
+    def batched_round() -> list[dict[str, Any]]:
+        out = []
+        for physics in batched_physics:
+            log(f"native batched peer ({physics}, {ref_n} envs)")
+            out.append(
+                bench_native_batched_peer(
+                    env_config, ref_n, args.steps, args.repeats, physics, batched_threads
+                )
+            )
+        return out
+
+    batched_runs = batched_round()
     for key in ("mjx_physics", "mjx_physics_procs", "mjx_control", "train", "rollout"):
         result[key] = []
     for n in ns:
@@ -636,6 +727,11 @@ def main(argv: list[str] | None = None) -> int:
         result["train"].append(bench_train(params, env_config, n, args.steps, args.repeats))
     log("native peer again")
     native_runs.append(bench_native_peer(env_config, args.native_steps, args.repeats))
+    batched_runs += batched_round()
+    # As for the 1-env peer: the fastest backend and run is the peer, favouring it.
+    result["native_batched_peer"] = max(batched_runs, key=lambda r: r["control_steps_per_s"]) | {
+        "runs": batched_runs
+    }
     # Measured before and after the MJX figures; the ratios use the faster peer, so
     # machine noise can only make MJX look worse.
     result["native_peer"] = max(native_runs, key=lambda r: r["control_steps_per_s"]) | {
@@ -664,6 +760,11 @@ def main(argv: list[str] | None = None) -> int:
     result["ratios"] = {"per_num_envs": r["per_num_envs"]}
     result["ratio_num_envs"] = r["ratio_num_envs"]
     result["ratio_train_vs_native_peer"] = r["ratio_train_vs_native_peer"]
+    result["ratio_train_vs_native_batched_peer"] = r["ratio_train_vs_native_batched_peer"]
+    result["ratios"]["ratio_train_vs_native_batched_peer"] = r["ratio_train_vs_native_batched_peer"]
+    result["native_batched_peer_control_steps_per_s"] = result["native_batched_peer"][
+        "control_steps_per_s"
+    ]
     result["ratio_mjx_vs_rollout"] = r["ratio_mjx_vs_rollout"]
     result["ratio_mjx_procs_vs_rollout"] = r["ratio_mjx_procs_vs_rollout"]
     result["machine"]["loadavg_end"] = list(os.getloadavg())
@@ -678,6 +779,7 @@ def main(argv: list[str] | None = None) -> int:
         plot(result, args.plot)
     log(
         f"ratio_train_vs_native_peer={result['ratio_train_vs_native_peer']:.2f} "
+        f"ratio_train_vs_native_batched_peer={result['ratio_train_vs_native_batched_peer']:.2f} "
         f"ratio_mjx_vs_rollout={result['ratio_mjx_vs_rollout']:.2f} "
         f"ratio_mjx_procs_vs_rollout={common.fmt(result['ratio_mjx_procs_vs_rollout'], 2)} "
         f"({ref_n} envs)"

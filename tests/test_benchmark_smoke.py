@@ -19,7 +19,7 @@ from mjxpend import controller
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig
-from mjxpend.qlearning import discretize
+from mjxpend.qlearning import discretize, nstep_targets, td_update
 from mjxpend.robot import load_model
 from mjxpend.trainer import hyper_from_config, schedules
 
@@ -97,9 +97,17 @@ def test_sps_smoke(tmp_path: Path) -> None:
     runs = result["native_peer"]["runs_control_steps_per_s"]
     assert len(runs) == 2 and result["native_peer"]["control_steps_per_s"] == max(runs)
     assert _positive(result["compile"]["train_compile_s"])
+    batched = result["native_batched_peer"]
+    assert batched["num_envs"] == 2 and _positive(batched["control_steps_per_s"])
+    # Both backends, measured before and after the MJX figures; the fastest is the peer.
+    assert sorted(r["physics"] for r in batched["runs"]) == ["data", "data", "rollout", "rollout"]
+    assert batched["control_steps_per_s"] == max(r["control_steps_per_s"] for r in batched["runs"])
+    assert result["native_batched_peer_control_steps_per_s"] == batched["control_steps_per_s"]
+    assert _positive(result["ratio_train_vs_native_batched_peer"])
     (ratio,) = result["ratios"]["per_num_envs"]
     assert all(_positive(ratio[k]) for k in ("train_vs_native_peer", "mjx_vs_rollout"))
     assert "ratio_train_vs_native_peer" in md.read_text()
+    assert "ratio_train_vs_native_batched_peer" in md.read_text()
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -158,6 +166,118 @@ def test_native_peer_matches_jax(params1: envlib.EnvParams) -> None:
     assert learner.env_steps == 300
     assert learner.episodes > 0
     assert int(learner.visits.sum()) == 300 - learner.physics_faults
+
+
+def test_batched_peer_steps_like_one_env_peer() -> None:
+    """8 envs stepped by mujoco.rollout or a thread pool = 8 one-env peers, same actions."""
+    # 12 steps per episode: the comparison crosses a truncation and its auto-reset.
+    env_config = EnvConfig(robot="model1", max_steps=12)
+    model = load_model("model1")
+    k = peer.PeerConsts.from_model(model, env_config)
+    n, steps = 8, 30
+    batched = {
+        kind: peer.NativeEnvs(model, k, n, np.random.default_rng(1), physics=kind, threads=2)
+        for kind in peer.PHYSICS
+    }
+    singles = [peer.NativeEnvs(model, k, 1, np.random.default_rng(2)) for _ in range(n)]
+    actions = np.random.default_rng(3).integers(0, 2, (steps, n))  # (T, B)
+    for t in range(steps):
+        if t % env_config.max_steps == 0:
+            # The same fresh start everywhere (the rngs differ), then identical actions.
+            qpos, qvel = singles[0].start_pose(n)
+            for envs in batched.values():
+                envs.reset(np.arange(n), (qpos, qvel))
+            for i, one in enumerate(singles):
+                one.reset(np.array([0]), (qpos[i : i + 1], qvel[i : i + 1]))
+        out = {kind: envs.step(actions[t]) for kind, envs in batched.items()}
+        ones = [one.step(actions[t, i : i + 1]) for i, one in enumerate(singles)]
+        want_obs = np.concatenate([o.final_obs for o in ones])  # (B, 4)
+        want_done = np.concatenate([o.truncated for o in ones])  # (B,)
+        for kind, tr in out.items():
+            # rollout recovers MuJoCo's warm start from the velocities: equal to ~1e-13.
+            np.testing.assert_allclose(tr.final_obs, want_obs, rtol=0, atol=1e-9, err_msg=kind)
+            np.testing.assert_array_equal(tr.truncated, want_done)
+            np.testing.assert_array_equal(tr.terminated, np.zeros(n, bool))
+            np.testing.assert_array_equal(tr.reward, np.ones(n))
+        if want_done.all():
+            assert (t + 1) % env_config.max_steps == 0
+            for envs in batched.values():
+                # Fresh auto-reset: t = 0, standing targets, a start inside the start range.
+                np.testing.assert_array_equal(envs.t, np.zeros(n))
+                np.testing.assert_array_equal(envs.q_cmd, np.tile(k.q_stand, (n, 1)))
+                assert np.all(np.abs(envs.obs[:, 2]) <= k.init_angle + 1e-9)
+                np.testing.assert_array_equal(out["rollout"].episode_length, np.full(n, 12))
+    assert all(o.t[0] == steps % env_config.max_steps for o in singles)
+
+
+def test_batched_peer_update_matches_jax() -> None:
+    """The numpy batched TD update and n-step targets equal the JAX ones on hand-built data."""
+    rng = np.random.default_rng(0)
+    q0 = rng.normal(50.0, 5.0, (6, 2))  # (S, A)
+    # Cell (1, 0) three times, (4, 1) twice, one masked transition on (2, 1).
+    state = np.array([1, 1, 4, 1, 2, 4, 0])
+    action = np.array([0, 0, 1, 0, 1, 1, 1])
+    target = np.array([60.0, 40.0, 55.0, 52.0, 10.0, 45.0, 48.0])
+    mask = np.array([True, True, True, True, False, True, True])
+    visits = rng.integers(0, 5, (6, 2))
+    for mode in ("sequential", "mean"):
+        for vis in (None, visits):
+            q_np = q0.copy()
+            cells, count = peer.td_update_np(q_np, state, action, target, 0.3, mask, mode, vis)
+            q_jx, count_jx = td_update(
+                jnp.asarray(q0, jnp.float32),
+                jnp.asarray(state),
+                jnp.asarray(action),
+                jnp.asarray(target, jnp.float32),
+                jnp.float32(0.3),
+                mask=jnp.asarray(mask),
+                mode=mode,
+                visits=None if vis is None else jnp.asarray(vis),
+            )
+            np.testing.assert_allclose(q_np, q_jx, rtol=1e-5, err_msg=mode)
+            full = np.zeros(q0.size, np.int64)
+            full[cells] = count
+            np.testing.assert_array_equal(full.reshape(q0.shape), count_jx)
+    # By hand: (1, 0) moves by 1 - 0.7^3 of the mean delta of its three targets.
+    q_np = q0.copy()
+    peer.td_update_np(q_np, state, action, target, 0.3, mask)
+    mean_delta = np.mean([60.0, 40.0, 52.0]) - q0[1, 0]
+    assert q_np[1, 0] == pytest.approx(q0[1, 0] + (1 - 0.7**3) * mean_delta)
+    assert q_np[2, 1] == q0[2, 1]  # masked: untouched
+
+    # n-step targets of a 5-step window: terminations, truncations and full windows.
+    n, b = 5, 64
+    reward = rng.integers(0, 2, (n, b)).astype(np.float64)  # (n, B)
+    terminated = rng.random((n, b)) < 0.15
+    done = terminated | (rng.random((n, b)) < 0.1)
+    next_state = rng.integers(0, 6, (n, b))
+    got = peer.nstep_targets_np(q0, reward, terminated, done, next_state, 0.9)
+    want = nstep_targets(
+        jnp.asarray(q0, jnp.float32),
+        jnp.asarray(reward, jnp.float32),
+        jnp.asarray(terminated),
+        jnp.asarray(done),
+        jnp.asarray(next_state),
+        jnp.float32(0.9),
+    )
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def test_batched_trainer_learns_into_its_tables() -> None:
+    """A 8-env, 2-table, 3-step NativeTrainer: every kept transition lands in its own table."""
+    env_config = EnvConfig(robot="model1", max_steps=20)
+    # Q starts at 0, so exactly the visited cells (returns > 0) move off it.
+    config = TrainConfig(env=env_config, num_envs=8, tables=2, n_step=3, q_init=0.0)
+    trainer = peer.NativeTrainer(config, physics="rollout", threads=2)
+    trainer.run(40)
+    assert trainer.env_steps == 320 and trainer.iteration == 40
+    assert trainer.episodes >= 8  # every env truncates at 20 steps, if not earlier
+    # The 3-step window learns from iteration 2 on: 38 updates per env.
+    assert int(trainer.visits.sum()) == 38 * 8 - trainer.physics_faults
+    s = config.n_states
+    half = trainer.visits.reshape(2, s, 2).sum(axis=(1, 2))  # (tables,)
+    np.testing.assert_array_equal(half, [38 * 4, 38 * 4])
+    np.testing.assert_array_equal(trainer.q > 0, trainer.visits > 0)
 
 
 @pytest.mark.slow  # the benchmark smoke: greedy_probe.py end to end on model2
