@@ -30,19 +30,23 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     common.set_persistent_cache(args.cache_dir)
+    from mjxpend import cores
     from mjxpend.config import TrainConfig
     from mjxpend.env import EnvConfig
-    from mjxpend.trainer import hyper_from_config, make_train
+    from mjxpend.run import make_programs
+    from mjxpend.trainer import hyper_from_config
 
     t_import = time.perf_counter()
     config = TrainConfig(
         env=EnvConfig(robot=args.robot), num_envs=args.num_envs, chunk_iters=args.chunk_iters
     )
-    trainer = make_train(config)
-    hyper = hyper_from_config(config)
-    ts = jax.block_until_ready(jax.jit(trainer.init)(jax.random.key(0)))
+    # The program train.py runs: on every core (mjxpend.cores), or on one.
+    cores.request_host_devices(cores.shards_for(config, cores.usable_cores()))
+    programs = make_programs(config, cores.training_mesh(config))
+    hyper = programs.place(hyper_from_config(config))
+    ts = jax.block_until_ready(programs.init())
     t_setup = time.perf_counter()
-    lowered = jax.jit(trainer.chunk, donate_argnums=0).lower(ts, hyper)
+    lowered = programs.chunk.lower(ts, hyper)
     t_lower = time.perf_counter()
     compiled = lowered.compile()
     t_compile = time.perf_counter()
@@ -63,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
                 "first_chunk_s": t_first - t_compile,
                 "to_first_step_s": t_first - T_START,
                 "cache_files": cache_files,
+                "devices": programs.shards,
             }
         )
     )

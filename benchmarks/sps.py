@@ -4,7 +4,8 @@ Measured side by side in one run, on the same robot MJCF and physics options:
 
 1. MJX physics: ``jit`` of a ``lax.scan`` over batched ``mjx.step`` (raw physics), and
    over batched ``mjxpend.env.step`` (control steps, with controller and auto-reset);
-2. the training step of ``train.py`` (act + physics + scatter update), ``Trainer.chunk``;
+2. the training step of ``train.py`` (act + physics + scatter update), ``Trainer.chunk``,
+   on every core as ``train.py`` runs it (``mjxpend.cores``) and held to one core;
 3. the native peers: ``mujoco.mj_step`` from a Python loop, one env, numpy Q-learner;
    and the batched native trainer at the ratio batch size (``mujoco.rollout`` or an
    ``MjData`` per env over a thread pool, vectorised numpy controller and Q-update);
@@ -39,10 +40,12 @@ import numpy as np
 from mujoco import mjx
 from native_peer import PHYSICS, NativePeer, NativeTrainer, PeerConsts, torso_pitch_np
 
+from mjxpend import cores
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig, EnvParams
 from mjxpend.robot import ROBOTS, load_model
+from mjxpend.run import make_programs
 from mjxpend.trainer import hyper_from_config, make_train
 
 HERE = Path(__file__).resolve().parent
@@ -183,16 +186,36 @@ def bench_mjx_control(params: EnvParams, n: int, steps: int, repeats: int) -> di
     }
 
 
+def train_config(env_config: EnvConfig, n: int, steps: int, devices: int) -> TrainConfig:
+    """``train.py``'s default config at ``n`` envs; ``devices`` 1 holds it to one core."""
+    # Tiny smoke batches cannot split into the default 4 tables.
+    tables = TrainConfig.tables if n % TrainConfig.tables == 0 else 1
+    return TrainConfig(
+        env=env_config, num_envs=n, chunk_iters=steps, tables=tables, devices=devices
+    )
+
+
 def bench_train(
-    params: EnvParams, env_config: EnvConfig, n: int, steps: int, repeats: int
+    params: EnvParams, env_config: EnvConfig, n: int, steps: int, repeats: int, devices: int = 0
 ) -> dict[str, Any]:
-    """The jitted training chunk of ``train.py`` (``chunk_iters=steps``) for ``n`` envs."""
-    config = TrainConfig(env=env_config, num_envs=n, chunk_iters=steps)
-    trainer = make_train(config, params=params)
-    hyper = hyper_from_config(config)
-    ts = jax.block_until_ready(jax.jit(trainer.init)(jax.random.key(0)))
-    # Donation as in mjxpend.run, so memory traffic matches the real trainer.
-    chunk = jax.jit(trainer.chunk, donate_argnums=0)
+    """The jitted training chunk of ``train.py`` (``chunk_iters=steps``) for ``n`` envs.
+
+    ``devices`` 0 is ``train.py``'s default (every core, ``mjxpend.cores``); 1 is the
+    same trainer held to one device, so one core.
+    """
+    config = train_config(env_config, n, steps, devices)
+    mesh = cores.training_mesh(config)
+    programs = make_programs(config, mesh) if mesh is not None else None
+    if programs is None:
+        trainer = make_train(config, params=params)
+        hyper = hyper_from_config(config)
+        ts = jax.block_until_ready(jax.jit(trainer.init)(jax.random.key(0)))
+        # Donation as in mjxpend.run, so memory traffic matches the real trainer.
+        chunk = jax.jit(trainer.chunk, donate_argnums=0)
+    else:
+        hyper = programs.place(hyper_from_config(config))
+        ts = jax.block_until_ready(programs.init())
+        chunk = programs.chunk
     compiled, lower_s, compile_s = _compile(chunk, ts, hyper)
     holder = [ts]
 
@@ -205,6 +228,7 @@ def bench_train(
     return {
         "num_envs": n,
         "chunk_iters": steps,
+        "devices": 1 if mesh is None else mesh.devices.size,
         "control_steps_per_s": n * steps / t,
         "physics_steps_per_s": n * steps * params.substeps / t,
         "times_s": times,
@@ -381,6 +405,7 @@ def ratios(result: dict[str, Any], ref_n: int) -> dict[str, Any]:
     per_n = []
     for n in result["settings"]["num_envs"]:
         train = _by_n(result["train"], n)
+        one_core = _by_n(result.get("train_one_core", []), n)
         phys = _by_n(result["mjx_physics"], n)
         ctrl = _by_n(result["mjx_control"], n)
         roll = _by_n(result["rollout"], n)
@@ -389,6 +414,9 @@ def ratios(result: dict[str, Any], ref_n: int) -> dict[str, Any]:
             {
                 "num_envs": n,
                 "train_vs_native_peer": train["control_steps_per_s"] / native,
+                "train_all_cores_vs_one": None
+                if one_core is None
+                else train["control_steps_per_s"] / one_core["control_steps_per_s"],
                 "mjx_control_vs_native_peer": ctrl["control_steps_per_s"] / native,
                 "mjx_vs_rollout": phys["physics_steps_per_s"] / roll["physics_steps_per_s"],
                 "mjx_procs_vs_rollout": None
@@ -402,6 +430,7 @@ def ratios(result: dict[str, Any], ref_n: int) -> dict[str, Any]:
         "per_num_envs": per_n,
         "ratio_num_envs": ref_n,
         "ratio_train_vs_native_peer": ref["train_vs_native_peer"],
+        "ratio_train_all_cores_vs_one": ref["train_all_cores_vs_one"],
         "ratio_train_vs_native_batched_peer": _by_n(result["train"], ref_n)["control_steps_per_s"]
         / batched,
         "ratio_mjx_vs_rollout": ref["mjx_vs_rollout"],
@@ -413,6 +442,12 @@ def _group_physics(runs: list[dict[str, Any]]) -> list[tuple[str, list[dict[str,
     """The batched peer's runs grouped by physics backend, in first-seen order."""
     kinds = list(dict.fromkeys(r["physics"] for r in runs))
     return [(k, [r for r in runs if r["physics"] == k]) for k in kinds]
+
+
+def _rate(rows: list[dict[str, Any]], n: int) -> float | None:
+    """Control steps per second of the row for ``n`` envs, if measured."""
+    row = _by_n(rows, n)
+    return None if row is None else row["control_steps_per_s"]
 
 
 def to_markdown(result: dict[str, Any]) -> str:
@@ -432,6 +467,8 @@ def to_markdown(result: dict[str, Any]) -> str:
                 common.fmt(roll["physics_steps_per_s"]),
                 common.fmt(ctrl["control_steps_per_s"]),
                 common.fmt(train["control_steps_per_s"]),
+                common.fmt(_rate(result.get("train_one_core", []), n)),
+                common.fmt(ratio["train_all_cores_vs_one"], 2),
                 common.fmt(ratio["train_vs_native_peer"], 2),
                 common.fmt(ratio["mjx_vs_rollout"], 2),
                 common.fmt(ratio["mjx_procs_vs_rollout"], 2),
@@ -444,7 +481,9 @@ def to_markdown(result: dict[str, Any]) -> str:
         f"MJX physics, {s['procs']} processes",
         f"rollout ({s['rollout_threads']} thr) physics steps/s",
         "MJX env control steps/s",
-        "train control steps/s",
+        "train control steps/s (every core)",
+        "train, one core",
+        "every core / one",
         "train / native peer",
         "MJX / rollout",
         f"MJX {s['procs']} proc / rollout",
@@ -487,6 +526,8 @@ def to_markdown(result: dict[str, Any]) -> str:
         f"{result['ratio_train_vs_native_peer']:.2f}  ",
         f"**ratio_train_vs_native_batched_peer** ({result['ratio_num_envs']} envs): "
         f"{result['ratio_train_vs_native_batched_peer']:.2f}  ",
+        f"**ratio_train_all_cores_vs_one** ({result['ratio_num_envs']} envs): "
+        f"{common.fmt(result.get('ratio_train_all_cores_vs_one'), 2)}  ",
         f"**ratio_mjx_vs_rollout** ({result['ratio_num_envs']} envs): "
         f"{result['ratio_mjx_vs_rollout']:.2f}  ",
         f"**ratio_mjx_procs_vs_rollout** ({result['ratio_num_envs']} envs, "
@@ -558,7 +599,8 @@ def plot(result: dict[str, Any], path: str) -> None:
     ]
     series_c = [
         ("MJX env.step", result["mjx_control"], "s-", "C1"),
-        ("training step", result["train"], "D-", "C3"),
+        ("training step (every core)", result["train"], "D-", "C3"),
+        ("training step, one core", result.get("train_one_core", []), "d--", "C3"),
     ]
     for ax, series, unit in ((ax_p, series_p, "physics"), (ax_c, series_c, "control")):
         for label, rows, style, colour in series:
@@ -658,7 +700,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"note: ratios at {ref_n} envs ({args.ratio_num_envs} not measured)", file=sys.stderr)
     # In-process compile times must be real compiles, never persistent-cache hits.
     common.set_persistent_cache(None)
+    # The host devices train.py's default uses, before anything starts JAX.
     env_config = EnvConfig(robot=args.robot)
+    default = train_config(env_config, ref_n, 1, devices=0)
+    cores.request_host_devices(cores.shards_for(default, cores.usable_cores()))
     mj_model = load_model(args.robot)
     opt = mj_model.opt
     result: dict[str, Any] = {
@@ -705,7 +750,8 @@ def main(argv: list[str] | None = None) -> int:
         return out
 
     batched_runs = batched_round()
-    for key in ("mjx_physics", "mjx_physics_procs", "mjx_control", "train", "rollout"):
+    keys = ("mjx_physics", "mjx_physics_procs", "mjx_control", "train", "train_one_core", "rollout")
+    for key in keys:
         result[key] = []
     for n in ns:
         log(f"{n} envs: rollout")
@@ -723,8 +769,12 @@ def main(argv: list[str] | None = None) -> int:
             )
         log(f"{n} envs: MJX control")
         result["mjx_control"].append(bench_mjx_control(params, n, args.steps, args.repeats))
-        log(f"{n} envs: training step")
+        log(f"{n} envs: training step (every core, as train.py)")
         result["train"].append(bench_train(params, env_config, n, args.steps, args.repeats))
+        log(f"{n} envs: training step held to one core (--devices 1)")
+        result["train_one_core"].append(
+            bench_train(params, env_config, n, args.steps, args.repeats, devices=1)
+        )
     log("native peer again")
     native_runs.append(bench_native_peer(env_config, args.native_steps, args.repeats))
     batched_runs += batched_round()
@@ -760,6 +810,7 @@ def main(argv: list[str] | None = None) -> int:
     result["ratios"] = {"per_num_envs": r["per_num_envs"]}
     result["ratio_num_envs"] = r["ratio_num_envs"]
     result["ratio_train_vs_native_peer"] = r["ratio_train_vs_native_peer"]
+    result["ratio_train_all_cores_vs_one"] = r["ratio_train_all_cores_vs_one"]
     result["ratio_train_vs_native_batched_peer"] = r["ratio_train_vs_native_batched_peer"]
     result["ratios"]["ratio_train_vs_native_batched_peer"] = r["ratio_train_vs_native_batched_peer"]
     result["native_batched_peer_control_steps_per_s"] = result["native_batched_peer"][
@@ -779,6 +830,7 @@ def main(argv: list[str] | None = None) -> int:
         plot(result, args.plot)
     log(
         f"ratio_train_vs_native_peer={result['ratio_train_vs_native_peer']:.2f} "
+        f"ratio_train_all_cores_vs_one={common.fmt(result['ratio_train_all_cores_vs_one'], 2)} "
         f"ratio_train_vs_native_batched_peer={result['ratio_train_vs_native_batched_peer']:.2f} "
         f"ratio_mjx_vs_rollout={result['ratio_mjx_vs_rollout']:.2f} "
         f"ratio_mjx_procs_vs_rollout={common.fmt(result['ratio_mjx_procs_vs_rollout'], 2)} "

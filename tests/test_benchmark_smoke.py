@@ -26,7 +26,7 @@ from mjxpend.trainer import hyper_from_config, schedules
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "benchmarks"
 EXPERIMENTS = ROOT / "experiments"
-SMOKE_TIMEOUT_S = 150
+SMOKE_TIMEOUT_S = 300
 # Unoptimised XLA compiles several times faster; the smoke run checks plumbing, not speed.
 SMOKE_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
@@ -60,7 +60,7 @@ def test_sps_smoke(tmp_path: Path) -> None:
     out, md, png = tmp_path / "sps.json", tmp_path / "sps.md", tmp_path / "sps.png"
     _run_bench(
         BENCH / "sps.py",
-        "--num-envs=2",
+        "--num-envs=4",  # 4 tables of 1 env: train.py's default shards them over the cores
         "--steps=2",
         "--repeats=1",
         "--native-steps=20",
@@ -77,20 +77,22 @@ def test_sps_smoke(tmp_path: Path) -> None:
         assert key in result["machine"], key
     assert result["machine"]["nproc"] > 0
     assert result["machine"]["jax_compilation_cache_enabled"] is False
-    assert result["ratio_num_envs"] == 2
+    assert result["ratio_num_envs"] == 4
     assert _positive(result["ratio_train_vs_native_peer"])
+    assert _positive(result["ratio_train_all_cores_vs_one"])
+    assert result["train_one_core"][0]["devices"] == 1
     assert _positive(result["ratio_mjx_vs_rollout"])
-    for engine in ("mjx_physics", "mjx_control", "train", "rollout"):
+    for engine in ("mjx_physics", "mjx_control", "train", "train_one_core", "rollout"):
         (row,) = result[engine]
-        assert row["num_envs"] == 2
+        assert row["num_envs"] == 4
         assert _positive(row["physics_steps_per_s"]), engine
         assert _positive(row["control_steps_per_s"]), engine
         assert len(row["times_s"]) == 1
     for engine in ("mjx_physics", "mjx_control", "train"):
         assert _positive(result[engine][0]["compile_s"]), engine
     assert result["rollout"][0]["threads"] == 2
-    (procs,) = result["mjx_physics_procs"]  # 2 envs over 2 pinned worker processes
-    assert procs["processes"] == 2 and procs["num_envs"] == 2
+    (procs,) = result["mjx_physics_procs"]  # 4 envs over 2 pinned worker processes
+    assert procs["processes"] == 2 and procs["num_envs"] == 4
     assert _positive(procs["physics_steps_per_s"]) and _positive(procs["window_s"])
     assert _positive(result["ratio_mjx_procs_vs_rollout"])
     assert _positive(result["native_peer"]["control_steps_per_s"])
@@ -98,7 +100,7 @@ def test_sps_smoke(tmp_path: Path) -> None:
     assert len(runs) == 2 and result["native_peer"]["control_steps_per_s"] == max(runs)
     assert _positive(result["compile"]["train_compile_s"])
     batched = result["native_batched_peer"]
-    assert batched["num_envs"] == 2 and _positive(batched["control_steps_per_s"])
+    assert batched["num_envs"] == 4 and _positive(batched["control_steps_per_s"])
     # Both backends, measured before and after the MJX figures; the fastest is the peer.
     assert sorted(r["physics"] for r in batched["runs"]) == ["data", "data", "rollout", "rollout"]
     assert batched["control_steps_per_s"] == max(r["control_steps_per_s"] for r in batched["runs"])
@@ -108,6 +110,7 @@ def test_sps_smoke(tmp_path: Path) -> None:
     assert all(_positive(ratio[k]) for k in ("train_vs_native_peer", "mjx_vs_rollout"))
     assert "ratio_train_vs_native_peer" in md.read_text()
     assert "ratio_train_vs_native_batched_peer" in md.read_text()
+    assert "ratio_train_all_cores_vs_one" in md.read_text()
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
