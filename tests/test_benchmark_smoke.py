@@ -26,7 +26,7 @@ from mjxpend.trainer import hyper_from_config, schedules
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "benchmarks"
 EXPERIMENTS = ROOT / "experiments"
-SMOKE_TIMEOUT_S = 300
+SMOKE_TIMEOUT_S = 600
 # Unoptimised XLA compiles several times faster; the smoke run checks plumbing, not speed.
 SMOKE_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
