@@ -13,6 +13,7 @@ from typing import Any
 
 from mjxpend.choices import BATCH_UPDATES, SCHEDULES, TD_OPERATORS
 from mjxpend.env import EnvConfig
+from mjxpend.randomize import check_spec
 from mjxpend.robot import ROBOTS
 
 # Paper section 4 (Table 2 and 4.2): minimum exploration and learning rates per robot.
@@ -22,6 +23,7 @@ MAX_NUM_ENVS = 65_536
 MAX_TABLE_BYTES = 4 * 2**30
 MAX_N_STEP = 1000
 MAX_BALANCE_SECONDS = 3600.0
+MAX_DELAY_STEPS = 50  # --rand-max-delay: the pending-action buffer every env carries
 # Seeds stay far inside int32: selection and sweeps add offsets to them.
 MAX_SEED = 2**30
 # The paper's episode: 500 steps, the length its criterion (mean 400 over 50) is set for.
@@ -242,6 +244,7 @@ def validate(config: TrainConfig) -> TrainConfig:
         (e.angle_limit_deg > 0 and e.x_limit_cm > 0, "limits must be positive"),
     ]
     checks.append((0 <= config.seed <= MAX_SEED, f"--seed must be in 0..{MAX_SEED}"))
+    checks += check_spec(e.range_spec(), MAX_DELAY_STEPS)
     # NaN and inf pass the range checks above on some fields; none of them means anything.
     for name, value in (
         ("obs-range", config.obs_range),

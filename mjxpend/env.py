@@ -17,6 +17,12 @@ produced a non-finite state; ``truncated`` when the episode reaches ``max_steps`
 terminating. The two flags are never both set. After either, the env
 auto-resets to a freshly drawn random start; ``final_obs`` keeps the observation
 before the reset for learning.
+
+Randomized physics (``EnvConfig.randomize``, ``randomize.py``): every reset draws the
+episode's physics, sensing and actuation delay from ``EnvParams.randomize`` and carries
+the draw in ``State.rand``. The policy then reads ``policy_obs(state)`` (noisy, biased)
+while ``obs`` stays the true observation that termination, reward and every recorded
+statistic use. Without it ``State.rand`` is None and nothing of it is traced.
 """
 
 from __future__ import annotations
@@ -35,8 +41,9 @@ from flax import struct
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
-from mjxpend import controller
+from mjxpend import controller, randomize
 from mjxpend.controller import ControllerParams
+from mjxpend.randomize import Randomized, Ranges, RangeSpec
 from mjxpend.robot import ROBOTS, RobotGeometry, UnknownRobotError, load_model, read_geometry
 
 
@@ -73,12 +80,70 @@ class EnvConfig:
     settle_s: float = dataclasses.field(
         default=1.5, metadata={"help": "native settling before the start pose is taken [s]"}
     )
+    randomize: bool = dataclasses.field(
+        default=False,
+        metadata={
+            "help": "draw the physics, sensing and actuation delay per episode and per env "
+            "from the --rand-* ranges (docs/robustness.md)"
+        },
+    )
+    rand_pole_mass: tuple[float, ...] = dataclasses.field(
+        default=(0.5, 2.0), metadata={"help": "--randomize: pole mass factor range LO,HI"}
+    )
+    rand_pole_length: tuple[float, ...] = dataclasses.field(
+        default=(0.8, 1.25), metadata={"help": "--randomize: pole length factor range LO,HI"}
+    )
+    rand_torso_mass: tuple[float, ...] = dataclasses.field(
+        default=(0.75, 1.25), metadata={"help": "--randomize: torso mass factor range LO,HI"}
+    )
+    rand_friction: tuple[float, ...] = dataclasses.field(
+        default=(0.2, 1.5),
+        metadata={"help": "--randomize: ground friction factor range LO,HI (every geom)"},
+    )
+    rand_gain: tuple[float, ...] = dataclasses.field(
+        default=(0.6, 1.5), metadata={"help": "--randomize: servo kp/kv factor range LO,HI"}
+    )
+    rand_joint_speed: tuple[float, ...] = dataclasses.field(
+        default=(0.7, 1.3), metadata={"help": "--randomize: joint speed cap factor range LO,HI"}
+    )
+    rand_noise: tuple[float, ...] = dataclasses.field(
+        default=(0.0005, 0.005, 0.001, 0.01),
+        metadata={
+            "help": "--randomize: largest sensor noise std on x,v,c,w (m, m/s, rad, rad/s); "
+            "each episode draws U(0, max)"
+        },
+    )
+    rand_bias: tuple[float, ...] = dataclasses.field(
+        default=(0.001, 0.005, 0.001, 0.005),
+        metadata={
+            "help": "--randomize: largest sensor bias on x,v,c,w (m, m/s, rad, rad/s); "
+            "each episode draws U(-b, b)"
+        },
+    )
+    rand_max_delay: int = dataclasses.field(
+        default=2,
+        metadata={"help": "--randomize: actuation delay drawn from 0..N control steps"},
+    )
 
     def __post_init__(self) -> None:
         if self.robot not in ROBOTS:
             raise UnknownRobotError(
                 f"unknown robot {self.robot!r}; valid robots: {', '.join(ROBOTS)}"
             )
+
+    def range_spec(self) -> RangeSpec:
+        """The --rand-* ranges as one host spec."""
+        return RangeSpec(
+            pole_mass=tuple(self.rand_pole_mass),
+            pole_length=tuple(self.rand_pole_length),
+            torso_mass=tuple(self.rand_torso_mass),
+            friction=tuple(self.rand_friction),
+            gain=tuple(self.rand_gain),
+            joint_speed=tuple(self.rand_joint_speed),
+            noise=tuple(self.rand_noise),
+            bias=tuple(self.rand_bias),
+            max_delay=self.rand_max_delay,
+        )
 
 
 @struct.dataclass
@@ -103,6 +168,8 @@ class EnvParams:
     root_dof: int = struct.field(pytree_node=False)
     pole_qpos: int = struct.field(pytree_node=False)
     pole_dof: int = struct.field(pytree_node=False)
+    # Randomized physics: where each reset draws its episode from; None: the nominal robot.
+    randomize: Ranges | None = None
 
     @property
     def control_dt(self) -> jax.Array:
@@ -126,6 +193,7 @@ class State:
     t: jax.Array  # () int32 steps taken in the current episode
     episode_length: jax.Array  # () int32 length of the episode that just ended, else 0
     key: jax.Array  # PRNG key for the next auto-reset
+    rand: Randomized | None = None  # this episode's physics draw and sensing (randomize)
 
 
 def settle(mj_model: mujoco.MjModel, geom: RobotGeometry, seconds: float) -> mujoco.MjData:
@@ -153,6 +221,10 @@ def make_params(
     geom = read_geometry(mj_model)
     settled = settle(mj_model, geom, config.settle_s)
     f32 = lambda v: jnp.asarray(v, dtype=jnp.float32)  # noqa: E731
+    rand = None
+    if config.randomize:
+        ids = body_ids(mj_model, geom)
+        rand = randomize.ranges(config.range_spec(), ids)
     return EnvParams(
         model=mjx.put_model(mj_model, device=device),
         init_qpos=f32(settled.qpos),
@@ -171,7 +243,38 @@ def make_params(
         root_dof=geom.root_dof_adr,
         pole_qpos=geom.pole_qpos_adr,
         pole_dof=geom.pole_dof_adr,
+        randomize=rand,
     )
+
+
+def body_ids(mj_model: mujoco.MjModel, geom: RobotGeometry) -> randomize.Bodies:
+    """The static body indices the physics change needs."""
+    return randomize.bodies(geom.pole_body, geom.torso_body, mj_model.body_inertia[geom.pole_body])
+
+
+def with_physics(params: EnvParams, p: randomize.Physics, ids: randomize.Bodies) -> EnvParams:
+    """Env params of one episode's mechanics ``p`` (sensing and delay act in ``step``)."""
+    return params.replace(
+        model=randomize.apply_model(params.model, p, ids),
+        controller=randomize.apply_controller(params.controller, p),
+    )
+
+
+def episode_params(state: State, params: EnvParams) -> EnvParams:
+    """The params the physics of ``state``'s episode runs on (``params`` when nominal)."""
+    if state.rand is None or params.randomize is None:
+        return params
+    return with_physics(params, state.rand.physics, params.randomize.bodies)
+
+
+def policy_obs(state: State) -> jax.Array:
+    """What the policy sees (4,): the sensed observation, or the true one when nominal."""
+    return state.obs if state.rand is None else state.rand.obs
+
+
+def policy_final_obs(state: State) -> jax.Array:
+    """What the policy saw of the pre-reset state (4,) (``final_obs`` when nominal)."""
+    return state.final_obs if state.rand is None else state.rand.final_obs
 
 
 def _torso_pitch(quat: jax.Array) -> jax.Array:
@@ -214,6 +317,11 @@ def reset(key: jax.Array, params: EnvParams) -> State:
     k_start, k_next = jax.random.split(key)
     data = _start_data(k_start, params)
     obs = observe(data, params)
+    rand = None
+    if params.randomize is not None:
+        # Keys of their own: the start tilt and rate are those of the nominal env's reset.
+        k_next, k_rand = jax.random.split(k_next)
+        rand = randomize.start(k_rand, params.randomize, obs)
     false = jnp.array(False)
     return State(
         data=data,
@@ -228,6 +336,7 @@ def reset(key: jax.Array, params: EnvParams) -> State:
         t=jnp.zeros((), jnp.int32),
         episode_length=jnp.zeros((), jnp.int32),
         key=k_next,
+        rand=rand,
     )
 
 
@@ -242,7 +351,15 @@ def episode_end(
 
 
 def physics_step(state: State, action: jax.Array, params: EnvParams) -> State:
-    """Apply one control step without auto-reset (``obs`` is the true next observation)."""
+    """Apply one control step without auto-reset (``obs`` is the true next observation).
+
+    Under randomized physics the episode's mechanics apply, ``action`` reaches the
+    controller after the episode's delay, and ``rand.obs`` is the sensed observation.
+    """
+    rand = state.rand
+    params = episode_params(state, params)
+    if rand is not None:
+        action, pending = randomize.delay(rand.pending, action, rand.physics.delay)
     q_new, b_new = controller.command(
         state.q_cmd, state.b_cmd, action, params.controller, params.control_dt
     )
@@ -260,6 +377,10 @@ def physics_step(state: State, action: jax.Array, params: EnvParams) -> State:
     fault = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
     t = state.t + 1
     terminated, truncated = episode_end(obs, fault, t, params)
+    if rand is not None:
+        k_sense, k_next = jax.random.split(rand.key)
+        seen = randomize.sense(jnp.where(fault, jnp.zeros_like(obs), obs), rand.physics, k_sense)
+        rand = rand.replace(obs=seen, final_obs=seen, pending=pending, key=k_next)
     return state.replace(
         data=data,
         obs=jnp.where(fault, jnp.zeros_like(obs), obs),
@@ -272,6 +393,7 @@ def physics_step(state: State, action: jax.Array, params: EnvParams) -> State:
         physics_fault=fault,
         t=t,
         episode_length=jnp.where(terminated | truncated, t, 0),
+        rand=rand,
     )
 
 
@@ -286,6 +408,9 @@ def step(state: State, action: jax.Array, params: EnvParams) -> State:
     def pick(a: jax.Array, b: jax.Array) -> jax.Array:
         return jnp.where(done, a, b)
 
+    rand = nxt.rand
+    if rand is not None:  # the fresh episode's draw; what the policy saw before it stays
+        rand = jax.tree.map(pick, fresh.rand, rand).replace(final_obs=rand.final_obs)
     return nxt.replace(
         data=jax.tree.map(pick, fresh.data, nxt.data),
         obs=pick(fresh.obs, nxt.obs),
@@ -293,4 +418,5 @@ def step(state: State, action: jax.Array, params: EnvParams) -> State:
         b_cmd=pick(fresh.b_cmd, nxt.b_cmd),
         t=pick(fresh.t, nxt.t),
         key=key,
+        rand=rand,
     )

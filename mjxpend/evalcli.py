@@ -195,7 +195,8 @@ def eval_env(config: TrainConfig, ns: Any) -> envlib.EnvConfig:
     """The evaluated task: the run's env with the horizon and start distribution asked for.
 
     The horizon becomes ``max_steps``, so the rollout, the robustness study and the video
-    all last it; by default it is the paper's episode, whatever the training length.
+    all last it; by default it is the paper's episode, whatever the training length. The
+    robot is the nominal one, even for a table trained with ``--randomize``.
     """
     env = config.env
     if ns.seconds is None:
@@ -214,7 +215,7 @@ def eval_env(config: TrainConfig, ns: Any) -> envlib.EnvConfig:
             f"--init-angle-deg must be below the {env.angle_limit_deg:g} deg termination "
             f"tilt, got {starts['init_angle_deg']}"
         )
-    return dataclasses.replace(env, max_steps=steps, **starts)
+    return dataclasses.replace(env, max_steps=steps, randomize=False, **starts)
 
 
 def print_table(result: dict[str, Any]) -> None:

@@ -70,7 +70,7 @@ def episode(
 
     def one_step(carry: tuple, _: None) -> tuple[tuple, Any]:
         state, alive, length, terminated, max_c, sum_c, max_x, fault = carry
-        action = policy(state.obs)
+        action = policy(envlib.policy_obs(state))  # sensed under randomized physics
         moved = state if disturb is None else disturb(state)
         nxt = envlib.physics_step(moved, action, params)
         # Freeze a finished episode: its statistics and recorded states stop at its end.

@@ -1,11 +1,18 @@
-"""Robustness study: success rate under perturbed physics, starts and pushes.
+"""Robustness study: success rate under perturbed physics, sensing, delay, starts and pushes.
 
 Every episode carries its own ``Perturbation`` (vmapped), so one compiled rollout
 covers every factor value at once. Factors not under study stay at their nominal
-value (factor 1, the config's start tilt, no push).
+value (factor 1, no noise, bias or delay, the config's start tilt, no push).
 
-The physics is changed through the ``mjx.Model`` fields ``mjx.step`` reads; ``NOTES``
-lists the approximations this takes (also written to robustness.json).
+The physics goes through ``randomize`` (the code training's ``--randomize`` draws
+with): each episode's env params hold ranges of zero width, so ``env.reset`` "draws"
+exactly the episode's value and ``env.step`` applies it. ``randomize.NOTES`` lists the
+approximations this takes (also written to robustness.json).
+
+Two factor sets: ``factors`` (the task: masses, length, friction, start tilt, pushes;
+``eval.py DIR --perturb``) and ``model_factors`` (model error: every physical
+parameter, sensing and delay; ``experiments/robustness.py``, the long-horizon study of
+nominal against randomized Q-tables and LQRs).
 """
 
 from __future__ import annotations
@@ -22,28 +29,34 @@ import numpy as np
 from flax import struct
 
 from mjxpend import env as envlib
-from mjxpend import evaluate
+from mjxpend import evaluate, randomize
 from mjxpend.evaluate import PolicyApply
+from mjxpend.lqr import linear_model, lqr_gain
+from mjxpend.policy import MixedPolicy, PolicyParams
+from mjxpend.randomize import Bodies, Physics
 from mjxpend.robot import RobotGeometry
 
 PERTURB_SEED_OFFSET = 7_919  # robustness starts never share keys with the main evaluation
 PUSH_WINDOW: tuple[int, int] = (50, 300)  # control steps in which the push lands
 NOTES: tuple[str, ...] = (
-    "Mass factors scale a body's body_mass and body_inertia together (same shape, denser "
-    "material); body/dof_invweight0, used only to scale constraint softness, stay nominal.",
-    "Pole length: the pole touches nothing, so its geom only matters for drawing. A uniform "
-    "rod of length s*L has its centre of mass at s*L/2 and transverse inertia m(sL)^2/12, so "
-    "the pole's body_ipos is scaled by s and its two transverse principal moments by s^2 "
-    "(the axial moment, from the capsule radius, stays). The LQR gain keeps the nominal "
-    "length: the controller does not know the change.",
-    "Friction: a contact takes the larger friction of its two geoms, so scaling only the feet "
-    "would change nothing while the floor's is as large; the factor scales the sliding "
-    "friction of every geom (floor and feet).",
-    "Every episode starts from the nominal settled pose, so a heavier or lighter torso begins "
-    "with a small sag transient; that is part of what is tested.",
+    *randomize.NOTES,
+    "The LQR gain keeps the nominal pole length: the nominal controller does not know the "
+    "change; the re-designed LQR ('lqr_informed') does (see INFORMED_NOTES).",
     f"Push: a kick of the given size and random sign added to the pole hinge's angular "
     f"velocity just before one control step drawn uniformly from {list(PUSH_WINDOW)}.",
 )
+INFORMED_NOTES: tuple[str, ...] = (
+    "The re-designed LQR knows the episode's true parameters wherever its design model has "
+    "them: its gain is designed for the true pole length; it subtracts the true sensor bias; "
+    "under a delay of d steps it acts on the state its linear model predicts d steps ahead "
+    "(zero input, body velocity held). The pole-on-body model has no pole mass, torso mass, "
+    "friction, servo gain or joint speed cap, and the sign policy no noise model, so on "
+    "those factors it is the nominal LQR (the same episodes, the same numbers).",
+)
+# The model-error study's references: value k of the noise (bias) factor is k times the
+# largest std (bias) --randomize trains with (EnvConfig's defaults).
+NOISE_REF: tuple[float, ...] = tuple(envlib.EnvConfig().rand_noise)
+BIAS_REF: tuple[float, ...] = tuple(envlib.EnvConfig().rand_bias)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +71,7 @@ class Factor:
 
 
 def factors(init_angle_deg: float) -> tuple[Factor, ...]:
-    """The studied factors; the tilt grid contains the config's own start range."""
+    """The task study's factors; the tilt grid contains the config's own start range."""
     tilts = tuple(sorted({0.5, 1.0, 2.0, 3.0, 4.0, float(init_angle_deg)}))
     return (
         Factor("pole_mass", "pole mass", "x nominal", (0.5, 1.0, 2.0, 4.0, 8.0), 1.0),
@@ -70,104 +83,193 @@ def factors(init_angle_deg: float) -> tuple[Factor, ...]:
     )
 
 
+# Model-error grids per robot: each factor runs from nominal out to where the nominal LQR
+# held a minute in fewer than half the starts of a probe, or to the physical limit noted
+# in docs/robustness.md.
+MODEL_GRIDS: dict[str, dict[str, tuple[float, ...]]] = {
+    robot: {
+        "pole_mass": (0.25, 1.0, 4.0, 16.0),
+        "pole_length": (0.5, 0.7, 1.0, 1.5, 2.0),
+        "torso_mass": (0.5, 1.0, 1.5, 2.0),
+        "friction": (0.05, 0.1, 0.3, 1.0, 2.0),
+        "gain": (0.2, 0.4, 1.0, 2.0),
+        "joint_speed": (0.4, 0.6, 1.0, 2.0),
+        "noise": (0.0, 1.0, 2.0, 4.0),
+        "bias": (0.0, 1.0, 2.0, 4.0),
+        "delay": (0.0, 1.0, 2.0, 4.0, 6.0),
+    }
+    for robot in ("model1", "model2")
+}
+_MODEL_LABELS: dict[str, tuple[str, str, float]] = {
+    "pole_mass": ("pole mass", "x nominal", 1.0),
+    "pole_length": ("pole length", "x nominal", 1.0),
+    "torso_mass": ("torso mass", "x nominal", 1.0),
+    "friction": ("ground friction", "x nominal", 1.0),
+    "gain": ("servo gain kp, kv", "x nominal", 1.0),
+    "joint_speed": ("joint speed cap", "x nominal", 1.0),
+    "noise": ("sensor noise std", "x the training range's largest", 0.0),
+    "bias": ("sensor bias", "x the training range's largest", 0.0),
+    "delay": ("actuation delay", "control steps (5 ms)", 0.0),
+}
+
+
+def model_factors(robot: str) -> tuple[Factor, ...]:
+    """The model-error study's factors for ``robot`` (``MODEL_GRIDS``)."""
+    grid_ = MODEL_GRIDS[robot]
+    return tuple(
+        Factor(name, *_MODEL_LABELS[name][:2], grid_[name], _MODEL_LABELS[name][2])
+        for name in grid_
+    )
+
+
 @struct.dataclass
 class Perturbation:
     """Per-episode perturbation (leading axis: episodes when batched)."""
 
-    pole_mass: jax.Array  # () factor
-    pole_length: jax.Array  # () factor
-    torso_mass: jax.Array  # () factor
-    friction: jax.Array  # () factor
+    physics: Physics  # the episode's mechanics, sensing and delay
     init_angle: jax.Array  # () start tilt half-range [rad]
     push: jax.Array  # () signed kick to the pole hinge rate [rad/s]
     push_step: jax.Array  # () int32 control step before which the kick lands
 
 
-@struct.dataclass
-class Bodies:
-    """Static indices and shapes the perturbation needs from the robot."""
-
-    pole: int = struct.field(pytree_node=False)
-    torso: int = struct.field(pytree_node=False)
-    pole_transverse: tuple[bool, bool, bool] = struct.field(pytree_node=False)
-
-
 def bodies(geom: RobotGeometry, params: envlib.EnvParams) -> Bodies:
     """Body ids and which principal moments of the pole are transverse (not axial)."""
     inertia = np.asarray(params.model.body_inertia[geom.pole_body])  # (3,)
-    axial = int(np.argmin(inertia))
-    return Bodies(
-        pole=geom.pole_body,
-        torso=geom.torso_body,
-        pole_transverse=tuple(i != axial for i in range(3)),
-    )
+    return randomize.bodies(geom.pole_body, geom.torso_body, inertia)
 
 
-def nominal(params: envlib.EnvParams) -> dict[str, float]:
-    """Field values of an unperturbed episode."""
-    return {
-        "pole_mass": 1.0,
-        "pole_length": 1.0,
-        "torso_mass": 1.0,
-        "friction": 1.0,
-        "init_angle": float(params.init_angle),
-        "push": 0.0,
-    }
+def nominal(params: envlib.EnvParams) -> dict[str, Any]:
+    """Host field values of an unperturbed episode (physics fields by name)."""
+    unperturbed = randomize.nominal()
+    phys = {f.name: np.asarray(getattr(unperturbed, f.name)) for f in dataclasses.fields(Physics)}
+    return {**phys, "init_angle": float(params.init_angle), "push": 0.0}
+
+
+def cells(table: tuple[Factor, ...]) -> tuple[list[tuple[str, float] | None], list[list[int]]]:
+    """(unique cells, per factor the cell of each value); None is the shared nominal cell.
+
+    Every factor's nominal value is the same episode set, run once.
+    """
+    unique: list[tuple[str, float] | None] = [None]
+    index: list[list[int]] = []
+    for factor in table:
+        row = []
+        for value in factor.values:
+            if value == factor.nominal and factor.name != "init_tilt":
+                row.append(0)
+            else:
+                unique.append((factor.name, float(value)))
+                row.append(len(unique) - 1)
+        index.append(row)
+    return unique, index
+
+
+def _set(row: dict[str, Any], name: str, value: float) -> None:
+    """Put one factor's value into a host row of episode fields."""
+    if name == "init_tilt":
+        row["init_angle"] = float(np.deg2rad(value))
+    elif name == "push":
+        row["push"] = float(np.deg2rad(value))
+    elif name == "noise":
+        row["noise"] = value * np.asarray(NOISE_REF, np.float32)
+    elif name == "bias":
+        row["bias"] = value * np.asarray(BIAS_REF, np.float32)
+    elif name == "delay":
+        row["delay"] = np.int32(round(value))
+    else:
+        row[name] = np.float32(value)
 
 
 def grid(
     key: jax.Array, params: envlib.EnvParams, table: tuple[Factor, ...], episodes: int
 ) -> Perturbation:
-    """Batch (F * V * episodes,) in factor-major, value, episode order."""
+    """Batch (C * episodes,) in ``cells(table)`` order, each cell's episodes together."""
     base = nominal(params)
-    rows: dict[str, list[float]] = {k: [] for k in base}
-    for factor in table:
-        for value in factor.values:
-            for _ in range(episodes):
-                for k, v in base.items():
-                    rows[k].append(v)
-                if factor.name == "init_tilt":
-                    rows["init_angle"][-1] = float(np.deg2rad(value))
-                elif factor.name == "push":
-                    rows["push"][-1] = float(np.deg2rad(value))
-                else:
-                    rows[factor.name][-1] = value
-    n = len(rows["push"])
+    rows: list[dict[str, Any]] = []
+    for cell in cells(table)[0]:
+        row = dict(base)
+        if cell is not None:
+            _set(row, *cell)
+        rows += [row] * episodes
+    n = len(rows)
     k_sign, k_step = jax.random.split(key)
     sign = jnp.where(jax.random.bernoulli(k_sign, 0.5, (n,)), 1.0, -1.0)
     lo, hi = PUSH_WINDOW
     step = jax.random.randint(k_step, (n,), lo, min(hi, params.max_steps))
-    f32 = lambda name: jnp.asarray(rows[name], jnp.float32)  # noqa: E731
+    stack = lambda name: np.stack([np.asarray(r[name]) for r in rows])  # noqa: E731
+    physics = Physics(**{f.name: jnp.asarray(stack(f.name)) for f in dataclasses.fields(Physics)})
     return Perturbation(
-        pole_mass=f32("pole_mass"),
-        pole_length=f32("pole_length"),
-        torso_mass=f32("torso_mass"),
-        friction=f32("friction"),
-        init_angle=f32("init_angle"),
-        push=f32("push") * sign,
+        physics=physics,
+        init_angle=jnp.asarray(stack("init_angle"), jnp.float32),
+        push=jnp.asarray(stack("push"), jnp.float32) * sign,
         push_step=step.astype(jnp.int32),
     )
 
 
-def apply(params: envlib.EnvParams, pert: Perturbation, ids: Bodies) -> envlib.EnvParams:
-    """Env params of one perturbed episode (see the module docstring for the physics)."""
-    m = params.model
-    s = pert.pole_length
-    transverse = jnp.asarray(ids.pole_transverse)
-    pole_inertia_scale = pert.pole_mass * jnp.where(transverse, s * s, 1.0)  # (3,)
-    model = m.replace(
-        body_mass=m.body_mass.at[ids.pole]
-        .multiply(pert.pole_mass)
-        .at[ids.torso]
-        .multiply(pert.torso_mass),
-        body_inertia=m.body_inertia.at[ids.pole]
-        .multiply(pole_inertia_scale)
-        .at[ids.torso]
-        .multiply(pert.torso_mass),
-        body_ipos=m.body_ipos.at[ids.pole].multiply(s),
-        geom_friction=m.geom_friction.at[:, 0].multiply(pert.friction),
+def max_delay(table: tuple[Factor, ...]) -> int:
+    """The largest delay of the grid (static: the pending-action buffer's length)."""
+    return max([round(v) for f in table if f.name == "delay" for v in f.values], default=0)
+
+
+def apply(
+    params: envlib.EnvParams, pert: Perturbation, ids: Bodies, delay_max: int = 0
+) -> envlib.EnvParams:
+    """Env params of one perturbed episode: ``reset`` draws exactly ``pert.physics``."""
+    return params.replace(
+        init_angle=pert.init_angle, randomize=randomize.fixed(pert.physics, ids, delay_max)
     )
-    return params.replace(model=model, init_angle=pert.init_angle)
+
+
+@struct.dataclass
+class Informed:
+    """Per-episode inputs of ``StudyPolicy``: what a controller knows of the episode."""
+
+    gain: jax.Array  # (4,) LQR gain
+    predict: jax.Array  # (4, 4) map from the (debiased) sensed state to the acted-on state
+    bias: jax.Array  # (4,) sensor offset the controller removes
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyPolicy:
+    """``((PolicyParams, Informed), obs) -> action``: ``MixedPolicy`` on a corrected state.
+
+    With ``predict = I``, ``bias = 0`` and the nominal gain it acts exactly as
+    ``MixedPolicy`` (the Q-tables and the nominal LQR).
+    """
+
+    inner: MixedPolicy
+
+    def __call__(self, pp: tuple[PolicyParams, Informed], obs: jax.Array) -> jax.Array:
+        """Action (int32) for one sensed observation (4,)."""
+        shared, known = pp
+        seen = known.predict @ (obs - known.bias)  # (4,)
+        return self.inner(shared.replace(gain=known.gain), seen)
+
+
+def uninformed(gain: jax.Array, n: int) -> Informed:
+    """Per-episode inputs (n,) that change nothing: the nominal gain, no correction."""
+    return Informed(
+        gain=jnp.tile(jnp.asarray(gain, jnp.float32), (n, 1)),
+        predict=jnp.tile(jnp.eye(4, dtype=jnp.float32), (n, 1, 1)),
+        bias=jnp.zeros((n, 4), jnp.float32),
+    )
+
+
+def informed(perts: Perturbation, pole_length: float, control_dt: float) -> Informed:
+    """Per-episode inputs (n,) of the LQR re-designed with each episode's true parameters."""
+    lengths = np.asarray(perts.physics.pole_length) * pole_length  # (n,)
+    delays = np.asarray(perts.physics.delay)  # (n,)
+    gains, predicts = {}, {}
+    for length, d in {(float(a), int(b)) for a, b in zip(lengths, delays, strict=True)}:
+        gains.setdefault(length, np.asarray(lqr_gain(length, control_dt)))
+        a, _ = linear_model(length, 9.81, control_dt)
+        predicts[(length, d)] = np.linalg.matrix_power(a, d).astype(np.float32)
+    pairs = list(zip(lengths.tolist(), delays.tolist(), strict=True))
+    return Informed(
+        gain=jnp.asarray(np.stack([gains[le] for le, _ in pairs]), jnp.float32),
+        predict=jnp.asarray(np.stack([predicts[(le, d)] for le, d in pairs]), jnp.float32),
+        bias=jnp.asarray(perts.physics.bias, jnp.float32),
+    )
 
 
 def episode(
@@ -177,13 +279,14 @@ def episode(
     pert: Perturbation,
     key: jax.Array,
     ids: Bodies,
-) -> tuple[jax.Array, jax.Array]:
-    """(length (), survived ()) of one perturbed greedy episode (``evaluate.episode``).
+    delay_max: int = 0,
+) -> evaluate.Rollout:
+    """One perturbed greedy episode (``evaluate.episode``, horizon ``params.max_steps``).
 
-    Survived means no termination within the horizon, so an episode that terminates
-    on its last step has the full length but did not survive.
+    ``rollout.terminated`` False means the episode survived: one that terminates on its
+    last step has the full length but did not survive.
     """
-    p = apply(params, pert, ids)
+    p = apply(params, pert, ids, delay_max)
 
     def push(state: envlib.State) -> envlib.State:
         kick = jnp.where(state.t == pert.push_step, pert.push, 0.0)
@@ -191,47 +294,55 @@ def episode(
         return state.replace(data=state.data.replace(qvel=qvel))
 
     act = functools.partial(policy, policy_params)
-    res = evaluate.episode(act, p, key, p.max_steps, disturb=push)
-    return res.length, ~res.terminated
+    return evaluate.episode(act, p, key, p.max_steps, disturb=push)
 
 
-@functools.partial(jax.jit, static_argnames=("policy", "ids"))
+@functools.partial(jax.jit, static_argnames=("policy", "ids", "episodes", "delay_max"))
 def study(
     policy: PolicyApply,
-    policy_params: Any,
+    shared: Any,
+    per_episode: Any,
     params: envlib.EnvParams,
     perts: Perturbation,
     key: jax.Array,
     ids: Bodies,
+    episodes: int,
+    delay_max: int = 0,
 ) -> tuple[jax.Array, jax.Array]:
     """(lengths (N,), survived (N,)) of one episode per perturbation in ``perts`` (N,).
 
-    ``policy`` must be hashable by value: with the policy's parameters and the env
-    params as arguments, every call with the same shapes reuses one compilation.
+    The policy acts on ``(shared, per_episode[i])``. Each block of ``episodes``
+    perturbations starts from the same ``episodes`` starts (``split(key, episodes)``), so
+    values, factors and controllers are compared on the same starts. ``policy`` must be
+    hashable by value: every call with the same shapes reuses one compilation.
     """
-    keys = jax.random.split(key, perts.push.shape[0])
-    one = lambda pert, k: episode(policy, policy_params, params, pert, k, ids)  # noqa: E731
-    return jax.vmap(one)(perts, keys)
+    n = perts.push.shape[0]
+    keys = jax.random.split(key, episodes)[jnp.arange(n) % episodes]  # (N,)
+
+    def one(pert: Perturbation, known: Any, k: jax.Array) -> tuple[jax.Array, jax.Array]:
+        res = episode(policy, (shared, known), params, pert, k, ids, delay_max)
+        return res.length, ~res.terminated
+
+    return jax.vmap(one)(perts, per_episode, keys)
 
 
 def summarize(
     table: tuple[Factor, ...], episodes: int, lengths: np.ndarray, survived: np.ndarray
 ) -> dict[str, dict[str, list[float]]]:
     """Per factor: success rate and mean length for each grid value."""
+    _, index = cells(table)
     out: dict[str, dict[str, list[float]]] = {}
-    i = 0
-    for factor in table:
-        rates, means = [], []
-        for _ in factor.values:
-            rates.append(float(np.mean(survived[i : i + episodes])))
-            means.append(float(np.mean(lengths[i : i + episodes])))
-            i += episodes
-        out[factor.name] = {"success_rate": rates, "mean_length": means}
+    for factor, row in zip(table, index, strict=True):
+        block = lambda a, c: a[c * episodes : (c + 1) * episodes]  # noqa: E731
+        out[factor.name] = {
+            "success_rate": [float(np.mean(block(survived, c))) for c in row],
+            "mean_length": [float(np.mean(block(lengths, c))) for c in row],
+        }
     return out
 
 
 def run_study(
-    policy: PolicyApply,
+    policy: MixedPolicy,
     controllers: dict[str, Any],
     params: envlib.EnvParams,
     geom: RobotGeometry,
@@ -239,35 +350,88 @@ def run_study(
     episodes: int,
     seed: int,
     log: Callable[[str], None],
+    table: tuple[Factor, ...] | None = None,
 ) -> tuple[tuple[Factor, ...], dict[str, Any]]:
     """(factors, per-controller ``summarize``) of the study; ``controllers``: name -> params.
 
-    Every controller meets the same starts and pushes: a paired comparison.
+    A controller's params are ``PolicyParams`` (the nominal LQR gain for an LQR), or the
+    string ``"lqr_informed"``: the LQR re-designed per episode (``informed``), run only
+    where that differs from the nominal LQR (``controllers`` must then hold ``"lqr"``).
+    Every controller meets the same starts, pushes and noise: a paired comparison.
     """
     ids = bodies(geom, params)
-    table = factors(init_angle_deg)
+    table = factors(init_angle_deg) if table is None else table
+    delay_max = max_delay(table)
     k_grid, k_run = jax.random.split(jax.random.key(seed + PERTURB_SEED_OFFSET))
     perts = grid(k_grid, params, table, episodes)
     n = int(perts.push.shape[0])
+    wrapped = StudyPolicy(policy)
     results: dict[str, Any] = {}
-    for name, policy_params in controllers.items():
-        log(f"perturb: {name} on {n} episodes ({len(table)} factors)")
+    raw: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name, pp in controllers.items():
         t0 = time.perf_counter()
-        lengths, survived = study(policy, policy_params, params, perts, k_run, ids)
-        results[name] = summarize(table, episodes, np.asarray(lengths), np.asarray(survived))
+        if isinstance(pp, str):
+            lengths, survived = _informed_run(
+                wrapped, controllers["lqr"], raw["lqr"], params, perts, k_run, ids, geom,
+                episodes, delay_max, log,
+            )  # fmt: skip
+        else:
+            log(f"perturb: {name} on {n} episodes ({len(table)} factors)")
+            out = study(wrapped, pp, uninformed(pp.gain, n), params, perts, k_run, ids,
+                        episodes, delay_max)  # fmt: skip
+            lengths, survived = (np.asarray(a) for a in out)
+        raw[name] = (lengths, survived)
+        results[name] = summarize(table, episodes, lengths, survived)
         log(f"perturb: {name} done in {time.perf_counter() - t0:.1f}s")
     return table, results
+
+
+def _informed_run(
+    policy: StudyPolicy,
+    lqr_params: PolicyParams,
+    lqr_raw: tuple[np.ndarray, np.ndarray],
+    params: envlib.EnvParams,
+    perts: Perturbation,
+    key: jax.Array,
+    ids: Bodies,
+    geom: RobotGeometry,
+    episodes: int,
+    delay_max: int,
+    log: Callable[[str], None],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Raw results of the re-designed LQR: rerun only the cells where it differs."""
+    known = informed(perts, geom.pole_length, float(params.control_dt))
+    nominal_gain = np.asarray(lqr_params.gain)
+    differs = (
+        np.any(np.abs(np.asarray(known.gain) - nominal_gain) > 0, axis=1)
+        | np.any(np.asarray(known.bias) != 0, axis=1)
+        | (np.asarray(perts.physics.delay) > 0)
+    )  # (N,)
+    cell_differs = differs.reshape(-1, episodes).any(axis=1)  # (C,)
+    lengths, survived = (a.copy() for a in lqr_raw)
+    picked = np.repeat(cell_differs, episodes)
+    if not picked.any():
+        return lengths, survived
+    log(f"perturb: lqr_informed on {int(picked.sum())} episodes (the rest equal lqr)")
+    sub = jax.tree.map(lambda a: a[picked], perts)
+    sub_known = jax.tree.map(lambda a: a[picked], known)
+    out = study(policy, lqr_params, sub_known, params, sub, key, ids, episodes, delay_max)
+    lengths[picked], survived[picked] = (np.asarray(a) for a in out)
+    return lengths, survived
 
 
 def report(
     table: tuple[Factor, ...], results: dict[str, Any], episodes: int, seed: int
 ) -> dict[str, Any]:
     """The robustness.json body (without the robot and checkpoint it describes)."""
+    notes = list(NOTES) + (list(INFORMED_NOTES) if "lqr_informed" in results else [])
     return {
         "episodes_per_value": episodes,
         "seed": seed,
         "push_window_steps": list(PUSH_WINDOW),
-        "approximations": list(NOTES),
+        "noise_ref": list(NOISE_REF),
+        "bias_ref": list(BIAS_REF),
+        "approximations": notes,
         "factors": {
             f.name: {
                 "label": f.label,

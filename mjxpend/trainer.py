@@ -324,12 +324,12 @@ def make_train(
         key, k_act = jax.random.split(ts.key)
         eps = epsilon_fn(ts.env_steps, hyper)
         alpha = alpha_fn(ts.env_steps, hyper)
-        s = batch_cells(ts.env_state.obs)  # (B,)
+        s = batch_cells(envlib.policy_obs(ts.env_state))  # (B,) what the policy sees
         actions = jax.vmap(select_action, in_axes=(0, 0, None))(
             local(jax.random.split(k_act, n_envs)), ts.q[s], eps
         )  # (B,)
         nxt = env_step(ts.env_state, actions, env_params())
-        s_next = batch_cells(nxt.final_obs)  # (B,) pre-reset next state
+        s_next = batch_cells(envlib.policy_final_obs(nxt))  # (B,) pre-reset next state
         history, batch = batch_targets(
             config, ts.q, ts.history, ts.iteration, s, actions, nxt, s_next, hyper.gamma
         )
