@@ -308,8 +308,8 @@ def study(
     ids: Bodies,
     episodes: int,
     delay_max: int = 0,
-) -> tuple[jax.Array, jax.Array]:
-    """(lengths (N,), survived (N,)) of one episode per perturbation in ``perts`` (N,).
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(lengths (N,), survived (N,), true start observations (N, 4)), one per ``perts`` (N,).
 
     The policy acts on ``(shared, per_episode[i])``. Each block of ``episodes``
     perturbations starts from the same ``episodes`` starts (``split(key, episodes)``), so
@@ -319,9 +319,10 @@ def study(
     n = perts.push.shape[0]
     keys = jax.random.split(key, episodes)[jnp.arange(n) % episodes]  # (N,)
 
-    def one(pert: Perturbation, known: Any, k: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def one(pert: Perturbation, known: Any, k: jax.Array) -> tuple[jax.Array, ...]:
         res = episode(policy, (shared, known), params, pert, k, ids, delay_max)
-        return res.length, ~res.terminated
+        start = envlib.reset(k, apply(params, pert, ids, delay_max)).obs  # the episode's start
+        return res.length, ~res.terminated, start
 
     return jax.vmap(one)(perts, per_episode, keys)
 
@@ -351,8 +352,12 @@ def run_study(
     seed: int,
     log: Callable[[str], None],
     table: tuple[Factor, ...] | None = None,
-) -> tuple[tuple[Factor, ...], dict[str, Any]]:
+    with_starts: bool = False,
+) -> tuple[Any, ...]:
     """(factors, per-controller ``summarize``) of the study; ``controllers``: name -> params.
+
+    With ``with_starts`` a third item maps each controller to its episodes' true start
+    observations (N, 4).
 
     A controller's params are ``PolicyParams`` (the nominal LQR gain for an LQR), or the
     string ``"lqr_informed"``: the LQR re-designed per episode (``informed``), run only
@@ -367,11 +372,11 @@ def run_study(
     n = int(perts.push.shape[0])
     wrapped = StudyPolicy(policy)
     results: dict[str, Any] = {}
-    raw: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    raw: dict[str, tuple[np.ndarray, ...]] = {}
     for name, pp in controllers.items():
         t0 = time.perf_counter()
         if isinstance(pp, str):
-            lengths, survived = _informed_run(
+            lengths, survived, starts = _informed_run(
                 wrapped, controllers["lqr"], raw["lqr"], params, perts, k_run, ids, geom,
                 episodes, delay_max, log,
             )  # fmt: skip
@@ -379,17 +384,19 @@ def run_study(
             log(f"perturb: {name} on {n} episodes ({len(table)} factors)")
             out = study(wrapped, pp, uninformed(pp.gain, n), params, perts, k_run, ids,
                         episodes, delay_max)  # fmt: skip
-            lengths, survived = (np.asarray(a) for a in out)
-        raw[name] = (lengths, survived)
+            lengths, survived, starts = (np.asarray(a) for a in out)
+        raw[name] = (lengths, survived, starts)
         results[name] = summarize(table, episodes, lengths, survived)
         log(f"perturb: {name} done in {time.perf_counter() - t0:.1f}s")
+    if with_starts:
+        return table, results, {name: r[2] for name, r in raw.items()}
     return table, results
 
 
 def _informed_run(
     policy: StudyPolicy,
     lqr_params: PolicyParams,
-    lqr_raw: tuple[np.ndarray, np.ndarray],
+    lqr_raw: tuple[np.ndarray, ...],
     params: envlib.EnvParams,
     perts: Perturbation,
     key: jax.Array,
@@ -398,7 +405,7 @@ def _informed_run(
     episodes: int,
     delay_max: int,
     log: Callable[[str], None],
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, ...]:
     """Raw results of the re-designed LQR: rerun only the cells where it differs."""
     known = informed(perts, geom.pole_length, float(params.control_dt))
     nominal_gain = np.asarray(lqr_params.gain)
@@ -408,16 +415,16 @@ def _informed_run(
         | (np.asarray(perts.physics.delay) > 0)
     )  # (N,)
     cell_differs = differs.reshape(-1, episodes).any(axis=1)  # (C,)
-    lengths, survived = (a.copy() for a in lqr_raw)
+    lengths, survived, starts = (a.copy() for a in lqr_raw)
     picked = np.repeat(cell_differs, episodes)
     if not picked.any():
-        return lengths, survived
+        return lengths, survived, starts
     log(f"perturb: lqr_informed on {int(picked.sum())} episodes (the rest equal lqr)")
     sub = jax.tree.map(lambda a: a[picked], perts)
     sub_known = jax.tree.map(lambda a: a[picked], known)
     out = study(policy, lqr_params, sub_known, params, sub, key, ids, episodes, delay_max)
-    lengths[picked], survived[picked] = (np.asarray(a) for a in out)
-    return lengths, survived
+    lengths[picked], survived[picked], starts[picked] = (np.asarray(a) for a in out)
+    return lengths, survived, starts
 
 
 def report(

@@ -23,6 +23,7 @@ ANGLE_COLOR = "#c0392b"
 X_COLOR = "#2c6fbb"
 Q_COLOR = "#2c6fbb"
 LQR_COLOR = "#e67e22"
+RAND_COLOR = "#27ae60"
 ACTION_CMAP = ListedColormap(["#5d8ec9", "#e9a03b"])  # 0 backward, 1 forward
 DPI = 130
 
@@ -226,12 +227,20 @@ def robustness(
     episodes: int,
     title: str,
     path: Path,
+    log_x: frozenset[str] = frozenset(),
 ) -> Path:
-    """Success rate vs each perturbation factor, one line per controller."""
+    """Success rate vs each perturbation factor, one line per controller (``log_x``: log2 axes)."""
     cols = 3
     rows = int(np.ceil(len(table) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.3 * rows), squeeze=False)
-    styles = {"qlearning": ("Q-learning", Q_COLOR, "o"), "lqr": ("LQR baseline", LQR_COLOR, "s")}
+    styles = {
+        "qlearning": ("Q-learning", Q_COLOR, "o"),
+        "lqr": ("LQR baseline", LQR_COLOR, "s"),
+        "qlearning_nominal": ("Q-table, nominal training", Q_COLOR, "o"),
+        "qlearning_randomized": ("Q-table, --randomize", RAND_COLOR, "D"),
+        "lqr_informed": ("LQR re-designed (true params)", LQR_COLOR, "^"),
+    }
+    dashed = {"lqr_informed"}
     for ax, factor in zip(axes.flat, table, strict=False):
         for name, per_factor in results.items():
             label, color, marker = styles.get(name, (name, "0.3", "^"))
@@ -241,8 +250,12 @@ def robustness(
                 color=color,
                 marker=marker,
                 lw=1.6,
+                ls="--" if name in dashed else "-",
+                alpha=0.8 if name in dashed else 1.0,
                 label=label,
             )
+        if factor.name in log_x:
+            ax.set_xscale("log", base=2)
         ax.axvline(factor.nominal, color="0.5", ls=":", lw=1.0)
         ax.set_ylim(-0.04, 1.04)
         ax.set_xlabel(f"{factor.label} [{factor.unit}]")

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from helpers import MJX_TIMEOUT_S, tiny_config
 
-from mjxpend import checkpoint, evalcli, perturb, plots, video
+from mjxpend import checkpoint, evalcli, perturb, plots, randomize, video
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig, make_params
 from mjxpend.robot import load_model, read_geometry
@@ -253,32 +253,33 @@ def test_running_mean_matches_naive() -> None:
 
 
 def test_perturbation_scales_the_right_fields() -> None:
-    """One factor per episode; mass, length and friction change the intended fields."""
+    """One factor per cell; an episode's params draw exactly its physics (randomize.py)."""
     params = make_params(EnvConfig(robot="model1"))
     geom = read_geometry(load_model("model1"))
     ids = perturb.bodies(geom, params)
     table = perturb.factors(1.0)
     perts = perturb.grid(jax.random.key(0), params, table, episodes=2)
-    n_values = sum(len(f.values) for f in table)
-    assert perts.push.shape == (2 * n_values,)
-    # Each row perturbs at most one factor; the others stay nominal.
+    unique, _ = perturb.cells(table)
+    assert perts.push.shape == (2 * len(unique),)
+    # Each cell perturbs at most one factor; the others stay nominal.
     nominal = perturb.nominal(params)
     changed = np.zeros(perts.push.shape, int)
-    for name, value in nominal.items():
-        changed += ~np.isclose(np.abs(np.asarray(getattr(perts, name))), value)
-    assert changed.max() == 1 and changed.sum() > 0
+    for name in ("pole_mass", "pole_length", "torso_mass", "friction"):
+        changed += ~np.isclose(np.asarray(getattr(perts.physics, name)), nominal[name])
+    changed += ~np.isclose(np.asarray(perts.init_angle), nominal["init_angle"])
+    changed += ~np.isclose(np.abs(np.asarray(perts.push)), nominal["push"])
+    # The shared nominal cell (first) and the start tilt at its nominal value change nothing.
+    assert changed.max() == 1 and changed[:2].sum() == 0
+    assert changed.sum() == 2 * (len(unique) - 2)
 
-    one = jax.tree.map(lambda a: a[0], perts).replace(
-        pole_mass=jnp.float32(2.0), pole_length=jnp.float32(1.5), friction=jnp.float32(0.5)
-    )
-    m0, m1 = params.model, perturb.apply(params, one, ids).model
+    one = jax.tree.map(lambda a: a[0], perts)
+    one = one.replace(physics=one.physics.replace(pole_mass=jnp.float32(2.0)))
+    p = perturb.apply(params, one, ids)
+    assert float(p.randomize.lo.pole_mass) == float(p.randomize.hi.pole_mass) == 2.0
+    m1 = randomize.apply_model(params.model, one.physics, ids)
     pole = geom.pole_body
-    assert float(m1.body_mass[pole]) == pytest.approx(2.0 * float(m0.body_mass[pole]))
-    np.testing.assert_allclose(m1.body_ipos[pole], 1.5 * np.asarray(m0.body_ipos[pole]))
-    ratio = np.asarray(m1.body_inertia[pole]) / np.asarray(m0.body_inertia[pole])
-    np.testing.assert_allclose(sorted(ratio), [2.0, 2.0 * 1.5**2, 2.0 * 1.5**2], rtol=1e-5)
-    np.testing.assert_allclose(m1.geom_friction[:, 0], 0.5 * np.asarray(m0.geom_friction[:, 0]))
-    assert float(m1.body_mass[geom.torso_body]) == float(m0.body_mass[geom.torso_body])
+    assert float(m1.body_mass[pole]) == pytest.approx(2.0 * float(params.model.body_mass[pole]))
+    assert float(m1.body_mass[geom.torso_body]) == float(params.model.body_mass[geom.torso_body])
 
 
 def test_renderer_failure_skips_video(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

@@ -1,0 +1,165 @@
+"""Model-error study: Q-tables trained on the nominal robot and with ``--randomize``,
+against the nominal LQR and an LQR re-designed with the true parameters, on 60 s episodes.
+
+For one robot, every factor of ``perturb.model_factors`` (pole mass and length, torso
+mass, friction, servo gain, joint speed cap, sensor noise, sensor bias, actuation delay)
+and each of its values, every controller plays the same ``--episodes`` fresh starts
+(tilt U(±1°), rate U(±2 °/s), the training runs' own start range) through the one
+rollout of ``mjxpend.evaluate``. Writes ``OUT/robustness.json`` (the robot's entry is
+added to or replaces the one there) and ``OUT/robustness_ROBOT.png``.
+
+python experiments/robustness.py --robot model2 --nominal runs/nominal_model2 \\
+    --randomized runs/rand_model2 --episodes 32 --seconds 60 --out docs/robustness
+python experiments/robustness.py --robot model2 --controllers lqr --episodes 8 --out /tmp/probe
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import mjxpend  # noqa: F401  (XLA flags and the compilation cache before JAX starts)
+
+# isort: split
+import numpy as np
+
+from mjxpend import checkpoint, perturb, plots
+from mjxpend import env as envlib
+from mjxpend.cli import fail
+from mjxpend.config import TrainConfig
+from mjxpend.lqr import lqr_gain
+from mjxpend.policy import mixed_policy, policy_params
+from mjxpend.robot import ROBOTS, load_model, read_geometry
+
+CONTROLLERS: tuple[str, ...] = ("qlearning_nominal", "qlearning_randomized", "lqr", "lqr_informed")
+# The wide grid ``--probe`` runs (nominal LQR only) to find where the LQR falls below 0.5;
+# ``perturb.MODEL_GRIDS`` is cut from it.
+PROBE_GRID: dict[str, tuple[float, ...]] = {
+    "pole_mass": (0.25, 1.0, 4.0, 16.0, 64.0),
+    "pole_length": (0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0),
+    "torso_mass": (0.5, 1.0, 1.5, 2.0, 3.0),
+    "friction": (0.02, 0.05, 0.1, 0.3, 1.0, 2.0),
+    "gain": (0.1, 0.2, 0.4, 1.0, 2.0),
+    "joint_speed": (0.2, 0.4, 0.6, 1.0, 2.0),
+    "noise": (0.0, 1.0, 2.0, 4.0, 8.0),
+    "bias": (0.0, 1.0, 2.0, 4.0, 8.0),
+    "delay": (0.0, 1.0, 2.0, 4.0, 6.0, 10.0),
+}
+LOG_X = frozenset({"pole_mass", "friction", "gain", "joint_speed", "torso_mass", "pole_length"})
+
+
+def load_table(path: Path, robot: str) -> tuple[TrainConfig, np.ndarray, int, str]:
+    """(config, the run's policy table, checkpoint step, which table) of a training dir."""
+    config, flat, step, _ = checkpoint.load(path, None)
+    checkpoint.check_arrays(config, flat, step)
+    if config.robot != robot:
+        fail(f"{path} was trained on {config.robot}, not {robot}")
+    q, which = checkpoint.choose_table(config, flat, "selected")
+    return config, q, step, which
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the study for one robot and write its JSON entry and figure."""
+    p = argparse.ArgumentParser(prog="robustness.py", description=__doc__.splitlines()[0])
+    p.add_argument("--robot", choices=ROBOTS, required=True)
+    p.add_argument("--nominal", type=Path, help="training dir of the nominal Q-table")
+    p.add_argument("--randomized", type=Path, help="training dir of the --randomize Q-table")
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated subset")
+    p.add_argument("--episodes", type=int, default=32, help="episodes per factor value")
+    p.add_argument("--seconds", type=float, default=60.0, help="episode length [s]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("docs/robustness"))
+    p.add_argument(
+        "--probe", action="store_true", help="the wide PROBE_GRID; writes probe.json, no figure"
+    )
+    ns = p.parse_args(argv)
+    names = [c for c in ns.controllers.split(",") if c]
+    unknown = sorted(set(names) - set(CONTROLLERS))
+    if unknown:
+        fail(f"unknown controllers {unknown}; valid: {', '.join(CONTROLLERS)}")
+    if "lqr_informed" in names and "lqr" not in names:
+        fail("lqr_informed needs lqr (it reuses the nominal LQR's episodes where they agree)")
+    tables: dict[str, Any] = {}
+    base = TrainConfig(env=envlib.EnvConfig(robot=ns.robot))
+    for name, path in (("qlearning_nominal", ns.nominal), ("qlearning_randomized", ns.randomized)):
+        if name not in names:
+            continue
+        if path is None:
+            fail(f"{name} needs --{name.split('_')[1]} DIR")
+        cfg, q, step, which = load_table(path, ns.robot)
+        tables[name] = {"config": cfg, "q": q, "dir": str(path), "step": step, "table": which}
+    layouts = {(tuple(t["config"].bins), tuple(t["config"].obs_range)) for t in tables.values()}
+    if len(layouts) > 1:
+        fail("the two Q-tables have different bins or ranges; one compiled study needs one")
+    cfg = next(iter(tables.values()))["config"] if tables else base
+    model = load_model(ns.robot)
+    steps = max(1, round(ns.seconds / (model.opt.timestep * cfg.env.substeps)))
+    env = dataclasses.replace(cfg.env, max_steps=steps, randomize=False)
+    cfg = dataclasses.replace(cfg, env=env)
+    params = envlib.make_params(env)
+    geom = read_geometry(model)
+    gain = lqr_gain(geom.pole_length, float(params.control_dt))
+    controllers: dict[str, Any] = {}
+    for name in names:
+        if name in tables:
+            controllers[name] = policy_params(cfg, tables[name]["q"], gain, "qlearning")
+        elif name == "lqr":
+            controllers[name] = policy_params(cfg, None, gain, "lqr")
+        else:
+            controllers[name] = "lqr_informed"
+    table = perturb.model_factors(ns.robot)
+    if ns.probe:
+        table = tuple(dataclasses.replace(f, values=PROBE_GRID[f.name]) for f in table)
+    t0 = time.perf_counter()
+    _, results, starts = perturb.run_study(
+        mixed_policy(cfg), controllers, params, geom, env.init_angle_deg, ns.episodes, ns.seed,
+        lambda m: print(f"[robustness] {m}", flush=True), table=table, with_starts=True,
+    )  # fmt: skip
+    wall = time.perf_counter() - t0
+    same = all(np.array_equal(starts[n], starts[names[0]]) for n in names)
+    entry = {
+        "robot": ns.robot,
+        "seconds": steps * float(params.control_dt),
+        "horizon_steps": steps,
+        "init_angle_deg": env.init_angle_deg,
+        "init_rate_deg": env.init_rate_deg,
+        "controllers": names,
+        "q_tables": {n: {k: t[k] for k in ("dir", "step", "table")} for n, t in tables.items()},
+        "lqr_gain": [float(g) for g in np.asarray(gain)],
+        "same_starts_for_every_controller": bool(same),
+        "episodes_run": {n: int(starts[n].shape[0]) for n in names},
+        "wall_s": wall,
+        **perturb.report(table, results, ns.episodes, ns.seed),
+    }
+    ns.out.mkdir(parents=True, exist_ok=True)
+    path = ns.out / ("probe.json" if ns.probe else "robustness.json")
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data[ns.robot] = entry
+    checkpoint.write_json_atomic(path, data)
+    fig = ns.out / f"robustness_{ns.robot}.png"
+    if not ns.probe:
+        plots.robustness(
+            table,
+            results,
+            ns.episodes,
+            f"{ns.robot}: success over {entry['seconds']:g} s from the same starts",
+            fig,
+            log_x=LOG_X,
+        )
+    print(f"[robustness] wrote {path} and {fig} ({wall:.0f} s; same starts: {same})")
+    for f in table:
+        row = "  ".join(
+            f"{n}=" + ",".join(f"{r:.2f}" for r in results[n][f.name]["success_rate"])
+            for n in names
+        )
+        print(f"{f.name:12s} {list(f.values)}  {row}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
