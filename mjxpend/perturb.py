@@ -87,19 +87,20 @@ def factors(init_angle_deg: float) -> tuple[Factor, ...]:
 # held a minute in fewer than half the starts of a probe, or to the physical limit noted
 # in docs/robustness.md.
 MODEL_GRIDS: dict[str, dict[str, tuple[float, ...]]] = {
-    robot: {
-        "pole_mass": (0.25, 1.0, 4.0, 16.0),
-        "pole_length": (0.5, 0.7, 1.0, 1.5, 2.0),
-        "torso_mass": (0.5, 1.0, 1.5, 2.0),
-        "friction": (0.05, 0.1, 0.3, 1.0, 2.0),
-        "gain": (0.2, 0.4, 1.0, 2.0),
-        "joint_speed": (0.4, 0.6, 1.0, 2.0),
-        "noise": (0.0, 1.0, 2.0, 4.0),
+    "model2": {
+        "pole_mass": (1.0, 4.0, 16.0, 64.0),  # the LQR never fell: x64 (32 kg) outweighs the robot
+        "pole_length": (0.5, 1.0, 1.25, 1.5),
+        "torso_mass": (1.0, 2.0, 2.5, 3.0),
+        "friction": (0.02, 0.05, 0.1, 1.0, 2.0),
+        "gain": (0.4, 0.7, 1.0, 2.0),
+        "joint_speed": (0.1, 0.2, 0.5, 1.0),  # x0.1: a 1.7 deg/s cap, the body barely moves
+        "noise": (0.0, 2.0, 4.0, 8.0),
         "bias": (0.0, 1.0, 2.0, 4.0),
-        "delay": (0.0, 1.0, 2.0, 4.0, 6.0),
-    }
-    for robot in ("model1", "model2")
+        "delay": (0.0, 1.0, 2.0, 3.0, 4.0),
+    },
 }
+# model1's shorter pole (0.6 m): its nominal LQR held x1.5 and fell only beyond x2.
+MODEL_GRIDS["model1"] = {**MODEL_GRIDS["model2"], "pole_length": (0.5, 1.0, 2.0, 3.0)}
 _MODEL_LABELS: dict[str, tuple[str, str, float]] = {
     "pole_mass": ("pole mass", "x nominal", 1.0),
     "pole_length": ("pole length", "x nominal", 1.0),
