@@ -63,10 +63,63 @@ def load_table(path: Path, robot: str) -> tuple[TrainConfig, np.ndarray, int, st
     return config, q, step, which
 
 
+def targets(entry: dict[str, Any]) -> dict[str, Any]:
+    """The issue's targets on one robot's entry: where the nominal LQR holds (>= 0.9) the
+    randomized table must too; where it does not, the randomized table must beat it for at
+    least half of those values."""
+    held, beaten, lost = [], [], []
+    for name, f in entry["factors"].items():
+        for i, value in enumerate(f["values"]):
+            lqr = f["lqr"]["success_rate"][i]
+            rand = f["qlearning_randomized"]["success_rate"][i]
+            point = {"factor": name, "value": value, "lqr": lqr, "randomized": rand}
+            if lqr >= 0.9:
+                held.append({**point, "met": rand >= 0.9})
+            else:
+                (beaten if rand > lqr else lost).append(point)
+    below = len(beaten) + len(lost)
+    return {
+        "lqr_holds_points": len(held),
+        "randomized_also_holds": sum(p["met"] for p in held),
+        "randomized_misses_where_lqr_holds": [p for p in held if not p["met"]],
+        "lqr_below_0.9_points": below,
+        "randomized_beats_lqr": len(beaten),
+        "target_hold_met": all(p["met"] for p in held),
+        "target_beat_met": below == 0 or len(beaten) >= below / 2,
+        "beaten_points": beaten,
+        "not_beaten_points": lost,
+    }
+
+
+def markdown(data: dict[str, Any]) -> str:
+    """Both robots side by side: one row per factor value, the four success rates each."""
+    robots = [r for r in ROBOTS if r in data]
+    short = {"qlearning_nominal": "Q nom", "qlearning_randomized": "Q rand", "lqr": "LQR",
+             "lqr_informed": "LQR true"}  # fmt: skip
+    head = "| factor | value | " + " | ".join(
+        f"{r}: {short[c]}" for r in robots for c in data[r]["controllers"]
+    )
+    lines = [head + " |", "|" + "---|" * (2 + sum(len(data[r]["controllers"]) for r in robots))]
+    first = data[robots[0]]["factors"]
+    for name, f in first.items():
+        values = sorted({v for r in robots for v in data[r]["factors"][name]["values"]})
+        for v in values:
+            cells = []
+            for r in robots:
+                fr = data[r]["factors"][name]
+                for c in data[r]["controllers"]:
+                    if v in fr["values"]:
+                        cells.append(f"{fr[c]['success_rate'][fr['values'].index(v)]:.2f}")
+                    else:
+                        cells.append("")
+            lines.append(f"| {f['label']} | {v:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the study for one robot and write its JSON entry and figure."""
     p = argparse.ArgumentParser(prog="robustness.py", description=__doc__.splitlines()[0])
-    p.add_argument("--robot", choices=ROBOTS, required=True)
+    p.add_argument("--robot", choices=ROBOTS, help="the robot studied (not with --summarize)")
     p.add_argument("--nominal", type=Path, help="training dir of the nominal Q-table")
     p.add_argument("--randomized", type=Path, help="training dir of the --randomize Q-table")
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated subset")
@@ -77,7 +130,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--probe", action="store_true", help="the wide PROBE_GRID; writes probe.json, no figure"
     )
+    p.add_argument(
+        "--summarize",
+        action="store_true",
+        help="print OUT/robustness.json as markdown and check the targets",
+    )
     ns = p.parse_args(argv)
+    if ns.summarize:
+        path = ns.out / "robustness.json"
+        data = json.loads(path.read_text())
+        for robot in data:
+            data[robot]["targets"] = targets(data[robot])
+            t = data[robot]["targets"]
+            print(f"{robot}: LQR >= 0.9 at {t['lqr_holds_points']} points, randomized >= 0.9 at "
+                  f"{t['randomized_also_holds']}; LQR < 0.9 at {t['lqr_below_0.9_points']}, "
+                  f"randomized beats it at {t['randomized_beats_lqr']}")  # fmt: skip
+        checkpoint.write_json_atomic(path, data)
+        print(markdown(data))
+        return 0
+    if ns.robot is None:
+        fail("--robot is required")
     names = [c for c in ns.controllers.split(",") if c]
     unknown = sorted(set(names) - set(CONTROLLERS))
     if unknown:
