@@ -91,7 +91,7 @@ def mjx_episodes(
     key = jax.random.key(seed + perturb.PERTURB_SEED_OFFSET)
     for name, controller in (("qlearning", "qlearning"), ("lqr", "lqr")):
         res = run(policy_params(cfg, q if name == "qlearning" else None, gain, controller), key)
-        traj = np.asarray(res.trajectory)  # (E, T + 1, 6)
+        traj = np.array(res.trajectory)  # (E, T + 1, 6), writable
         traj[:, :, 5] -= traj[:, :1, 5]  # the feet's slide from where they stood
         out[name] = traj
         out[f"{name}_length"] = np.asarray(res.length)

@@ -68,8 +68,13 @@ def targets(entry: dict[str, Any]) -> dict[str, Any]:
     randomized table must too; where it does not, the randomized table must beat it for at
     least half of those values."""
     held, beaten, lost = [], [], []
+    seen_nominal = False
     for name, f in entry["factors"].items():
         for i, value in enumerate(f["values"]):
+            if value == f["nominal"]:  # the one shared nominal cell counts once
+                if seen_nominal:
+                    continue
+                seen_nominal = True
             lqr = f["lqr"]["success_rate"][i]
             rand = f["qlearning_randomized"]["success_rate"][i]
             point = {"factor": name, "value": value, "lqr": lqr, "randomized": rand}

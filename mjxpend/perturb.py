@@ -258,7 +258,8 @@ def uninformed(gain: jax.Array, n: int) -> Informed:
 
 def informed(perts: Perturbation, pole_length: float, control_dt: float) -> Informed:
     """Per-episode inputs (n,) of the LQR re-designed with each episode's true parameters."""
-    lengths = np.asarray(perts.physics.pole_length) * pole_length  # (n,)
+    # float64: a float32 factor 1 times the length must give the nominal length exactly.
+    lengths = np.asarray(perts.physics.pole_length, np.float64) * pole_length  # (n,)
     delays = np.asarray(perts.physics.delay)  # (n,)
     gains, predicts = {}, {}
     for length, d in {(float(a), int(b)) for a, b in zip(lengths, delays, strict=True)}:
