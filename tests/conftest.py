@@ -2,25 +2,49 @@
 
 Every MJX test uses one tiny shape (``SMALL`` environments of model1, the
 ``helpers.tiny_config`` trainer), so each function compiles once per run; the
-persistent compilation cache (``import mjxpend``) serves the identical programs that
-``run()`` and the subprocesses compile again.
+persistent compilation cache serves the identical programs that ``run()`` and the
+subprocesses compile again (``tiny_trainer``'s chunk is ``run()``'s own program).
+
+Before JAX starts, this file points that cache at a fresh directory of this test run
+(``JAX_COMPILATION_CACHE_DIR``, inherited by subprocesses, removed at the end): every
+run starts from an empty cache. It also asks XLA for its cheap backend settings
+(``TEST_XLA_FLAGS``): MJX programs compile in about 60 % of the time, and the suite
+runs them only briefly. A ``JAX_COMPILATION_CACHE_DIR`` or one of those flags already
+in the environment is kept.
 """
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
-from pathlib import Path
-from types import SimpleNamespace
+import tempfile
 
-import jax
-import pytest
-from helpers import SMALL, tiny_config
+# Before anything imports jax: jax reads both variables when it starts.
+TEST_XLA_FLAGS = (
+    "--xla_backend_optimization_level=0",
+    "--xla_llvm_disable_expensive_passes=true",
+)
+_flags = os.environ.get("XLA_FLAGS", "")
+os.environ["XLA_FLAGS"] = " ".join(
+    [_flags, *(f for f in TEST_XLA_FLAGS if f.split("=")[0] not in _flags)]
+).strip()
+_OWN_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_CACHE = tempfile.mkdtemp(prefix="mjxpend-test-jax-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
 
-import mjxpend  # noqa: F401  (XLA flags and compilation cache before JAX starts)
-from mjxpend import env as envlib
-from mjxpend.env import EnvConfig
+import json  # noqa: E402
+import shutil  # noqa: E402
+from pathlib import Path  # noqa: E402
+from types import SimpleNamespace  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import pytest  # noqa: E402
+from helpers import SMALL, tiny_config  # noqa: E402
+
+import mjxpend  # noqa: F401, E402  (XLA flags before JAX starts)
+from mjxpend import env as envlib  # noqa: E402
+from mjxpend.env import EnvConfig  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -36,21 +60,9 @@ def step_jit():
 
 
 @pytest.fixture(scope="session")
-def physics_step_jit():
-    """Jitted single-env step without auto-reset."""
-    return jax.jit(envlib.physics_step)
-
-
-@pytest.fixture(scope="session")
 def reset_jit():
     """Jitted single-env reset."""
     return jax.jit(envlib.reset)
-
-
-@pytest.fixture(scope="session")
-def batch_reset_jit():
-    """Jitted reset of a batch (call it with ``SMALL`` keys: one compilation)."""
-    return jax.jit(jax.vmap(envlib.reset, in_axes=(0, None)))
 
 
 @pytest.fixture(scope="session")
@@ -67,11 +79,18 @@ def tiny_trainer(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
     config = tiny_config(tmp_path_factory.mktemp("tiny_trainer"))
     assert config.num_envs == SMALL
     trainer = make_train(config)
+    # run()'s own program (it donates the state): one compile serves both.
+    donated = jax.jit(trainer.chunk, donate_argnums=0)
+
+    def chunk(ts, hyper):
+        """One chunk from a copy of ``ts``: the caller's state stays valid."""
+        return donated(jax.tree.map(jnp.copy, ts), hyper)
+
     return SimpleNamespace(
         config=config,
         trainer=trainer,
         init=jax.jit(trainer.init),
-        chunk=jax.jit(trainer.chunk),
+        chunk=chunk,
         hyper=hyper_from_config(config),
     )
 
@@ -102,6 +121,7 @@ def copy_run(tiny_run: SimpleNamespace, tmp_path: Path):
     return copy
 
 
-def pytest_configure(config: pytest.Config) -> None:
-    """Keep subprocesses of the suite on the same compilation cache."""
-    os.environ.setdefault("MJXPEND_TEST", "1")
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """Remove this run's compilation cache (only one this file made)."""
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)

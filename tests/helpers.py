@@ -15,6 +15,9 @@ SMALL = 8
 # pytest-timeout limit of a test that runs MJX in-process (fixture setup included: the
 # first user of a shared fixture pays its compile, 10-90 s on a loaded 2-core machine).
 MJX_TIMEOUT_S = 420
+# Every evaluation of the fast suite (eval.py in-process and in subprocesses): 4 episodes
+# of 1 s, so all of them share one compiled rollout (the LQR and Q-table policies too).
+EVAL_SHAPE = ["--episodes", "4", "--seconds", "1"]
 
 
 def tiny_config(ckpt_dir: Path, **kw) -> TrainConfig:

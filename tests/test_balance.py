@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import EVAL_SHAPE
 
 from mjxpend import checkpoint, cli, evalcli
 from mjxpend.config import PAPER_EPISODE_STEPS, ConfigError, TrainConfig, preset_config
@@ -114,8 +115,8 @@ def eval_main(args: list[str]) -> int:
 def test_eval_horizon_and_starts(tmp_path: Path) -> None:
     """--seconds sets the horizon, --init-*-deg the starts; eval.json records them."""
     out = tmp_path / "e.json"
-    args = ["--controller", "lqr", "--robot", "model1", "--episodes", "4", "--no-plots"]
-    flags = ["--seconds", "1", "--init-angle-deg", "0.2", "--init-rate-deg", "0.5"]
+    args = ["--controller", "lqr", "--robot", "model1", *EVAL_SHAPE, "--no-plots"]
+    flags = ["--init-angle-deg", "0.2", "--init-rate-deg", "0.5"]  # EVAL_SHAPE: --seconds 1
     assert eval_main([*args, *flags, "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["max_steps"] == 200 and result["seconds"] == pytest.approx(1.0)

@@ -21,8 +21,17 @@ def _actions(n: int) -> np.ndarray:
     return np.array([(t // 5) % 2 for t in range(n)], dtype=np.int32)
 
 
-def test_mjx_matches_native_mujoco(params1, physics_step_jit, reset_jit) -> None:
-    """1 s of the same commands: MJX and native MuJoCo agree on body and pole."""
+def test_mjx_matches_native_mujoco(params1, step_jit, reset_jit) -> None:
+    """1 s of the same commands: MJX and native MuJoCo agree on body and pole.
+
+    ``step`` (the auto-resetting step every other test compiles) is ``physics_step`` until
+    an episode ends; wider limits (traced parameters: the same compiled program) keep this
+    one from ending.
+    """
+    wide = params1.replace(
+        angle_limit=jnp.asarray(np.pi / 2, params1.angle_limit.dtype),
+        x_limit=jnp.asarray(1.0, params1.x_limit.dtype),
+    )
     state = reset_jit(jax.random.key(3), params1)
     model = load_model("model1")
     g = read_geometry(model)
@@ -33,7 +42,8 @@ def test_mjx_matches_native_mujoco(params1, physics_step_jit, reset_jit) -> None
     n_ctrl = round(1.0 / float(params1.control_dt))
     for a in _actions(n_ctrl):
         q_prev = np.asarray(state.q_cmd)
-        state = physics_step_jit(state, jnp.int32(a), params1)
+        state = step_jit(state, jnp.int32(a), wide)
+        assert not bool(state.terminated | state.truncated) and int(state.t) > 0
         q_new = np.asarray(state.q_cmd)
         for k in range(params1.substeps):
             frac = (k + 1) / params1.substeps
@@ -101,7 +111,7 @@ def test_truncation_at_max_steps(params1) -> None:
 def test_truncation_through_step(params1, step_jit, reset_jit) -> None:
     """The episode counter reaches max_steps inside ``step`` and reports truncation."""
     state = reset_jit(jax.random.key(0), params1)
-    state = state.replace(t=jnp.int32(params1.max_steps - 1))
+    state = state.replace(t=state.t + (params1.max_steps - 1))  # as a jit output: no retrace
     nxt = step_jit(state, jnp.int32(0), params1)
     assert bool(nxt.truncated) and not bool(nxt.terminated)
     assert int(nxt.episode_length) == params1.max_steps
@@ -122,40 +132,60 @@ def test_auto_reset_fresh_start_keeps_terminal_obs(params1, step_jit, reset_jit)
         assert abs(float(nxt.obs[2])) <= float(params1.init_angle) + 1e-3
         assert int(nxt.t) == 0 and float(nxt.reward) == 0.0
         starts.append(float(nxt.obs[2]))
-        state = nxt.replace(data=state.data)  # same terminal physics, advanced key
+        state = state.replace(key=nxt.key)  # same terminal physics, advanced key
     assert len(set(starts)) == 3  # never a cached start
 
 
 def test_jit_matches_no_jit(params1, step_jit, reset_jit) -> None:
-    """The same key and actions give the same state with and without jit."""
+    """The same key and actions give the same state with and without jit.
+
+    Without ``jax.jit`` the step runs op by op, as JAX runs any function; only its
+    ``lax.scan`` over physics substeps compiles, as a scan always does. Fully op by op
+    (``jax.disable_jit``) is ``-m slow``: about a minute of CPU for one MJX step.
+    """
     key = jax.random.key(7)
     a = reset_jit(key, params1)
     b = envlib.reset(key, params1)
     np.testing.assert_array_equal(np.asarray(a.obs), np.asarray(b.obs))
+    # One step: each op-by-op call compiles its scan anew (the state is a constant in it).
     a = step_jit(a, jnp.int32(1), params1)
+    b = envlib.step(b, jnp.int32(1), params1)
+    np.testing.assert_allclose(np.asarray(a.obs), np.asarray(b.obs), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(a.data.qpos), np.asarray(b.data.qpos), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(a.q_cmd), np.asarray(b.q_cmd))
+    assert int(a.t) == int(b.t) == 1 and not bool(a.terminated) and not bool(b.terminated)
+
+
+@pytest.mark.slow  # one MJX step op by op: thousands of tiny compiles, ~1 min of CPU
+def test_disable_jit_matches_jit(params1, step_jit, reset_jit) -> None:
+    """Under ``jax.disable_jit`` (every scan unrolled in Python) the step matches too."""
+    key = jax.random.key(7)
+    a = step_jit(reset_jit(key, params1), jnp.int32(1), params1)
     with jax.disable_jit():
-        b = envlib.step(b, jnp.int32(1), params1)
+        b = envlib.step(envlib.reset(key, params1), jnp.int32(1), params1)
     np.testing.assert_allclose(np.asarray(a.obs), np.asarray(b.obs), atol=1e-6)
     np.testing.assert_allclose(np.asarray(a.data.qpos), np.asarray(b.data.qpos), atol=1e-6)
 
 
-def test_vmap_matches_python_loop(
-    params1, step_jit, reset_jit, batch_reset_jit, batch_step_jit
-) -> None:
+def test_vmap_matches_python_loop(params1, step_jit, reset_jit, batch_step_jit) -> None:
     """A vmapped batch equals stepping each environment alone."""
     keys = jax.random.split(jax.random.key(11), SMALL)
     actions = jnp.arange(SMALL, dtype=jnp.int32) % 2
-    batch = batch_reset_jit(keys, params1)
+    alone = [reset_jit(k, params1) for k in keys]
+    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *alone)
     batch = batch_step_jit(batch, actions, params1)
     for i in range(SMALL):
-        one = step_jit(reset_jit(keys[i], params1), actions[i], params1)
+        one = step_jit(alone[i], actions[i], params1)
         np.testing.assert_allclose(np.asarray(batch.obs[i]), np.asarray(one.obs), atol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(batch.data.qpos[i]), np.asarray(one.data.qpos), atol=1e-6
+        )
 
 
-def test_reset_draws_within_start_range(params1, batch_reset_jit) -> None:
+def test_reset_draws_within_start_range(params1, reset_jit) -> None:
     """Start tilts and rates are uniform within the configured ranges, pole-only."""
-    keys = jax.random.split(jax.random.key(5), 256).reshape(-1, SMALL)
-    obs = np.concatenate([np.asarray(batch_reset_jit(k, params1).obs) for k in keys])
+    keys = jax.random.split(jax.random.key(5), 256)
+    obs = np.stack([np.asarray(reset_jit(k, params1).obs) for k in keys])
     assert obs.shape == (256, 4)
     c = obs[:, 2]
     w = obs[:, 3]

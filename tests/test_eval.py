@@ -17,17 +17,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import MJX_TIMEOUT_S, tiny_config
+from helpers import EVAL_SHAPE, MJX_TIMEOUT_S
 
 from mjxpend import checkpoint, evalcli, perturb, plots, video
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig, make_params
 from mjxpend.robot import load_model, read_geometry
-from mjxpend.run import run
 
 ROOT = Path(__file__).resolve().parent.parent
-# Every rollout here uses this many episodes, so all share one compilation.
-EPISODES = "16"
 pytestmark = pytest.mark.timeout(MJX_TIMEOUT_S)
 EVAL_PY = ROOT / "eval.py"
 FIELDS = (
@@ -64,19 +61,18 @@ def eval_subprocess(args: list[str], cwd: Path) -> subprocess.CompletedProcess[s
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny model1 training run (800 steps, the shared tiny shape) with one checkpoint."""
+def ckpt(tmp_path_factory: pytest.TempPathFactory, tiny_run) -> Path:
+    """The shared tiny run (800 steps), copied with its last checkpoint (100) only."""
     out = tmp_path_factory.mktemp("ckpt") / "run"
-    # The selection scores the last chunk's table (as test_train's selection test does).
-    config = tiny_config(out, ckpt_every=4, select_every=4, select_episodes=16)
-    run(config, progress=False, final_eval=0)
+    shutil.copytree(tiny_run.dir, out, ignore=shutil.ignore_patterns("50"))
+    assert [p.name for p in (out / "checkpoints").iterdir()] == ["100"]
     return out
 
 
 @pytest.fixture(scope="module")
 def evaluated(ckpt: Path) -> tuple[Path, dict]:
     """eval.py on the tiny checkpoint with its default outputs."""
-    assert eval_main([str(ckpt), "--episodes", EPISODES, "--seed", "3"]) == 0
+    assert eval_main([str(ckpt), *EVAL_SHAPE, "--seed", "3"]) == 0
     return ckpt / "eval", json.loads((ckpt / "eval" / "eval.json").read_text())
 
 
@@ -86,10 +82,11 @@ def test_eval_json_fields(evaluated: tuple[Path, dict]) -> None:
     assert set(FIELDS) <= set(result)
     assert result["robot"] == "model1"
     assert result["controller"] == "qlearning"
-    assert result["episodes"] == 16
+    assert result["episodes"] == 4 and result["max_steps"] == 200  # EVAL_SHAPE
     assert result["checkpoint_step"] == 100  # 800 steps / 8 envs
-    assert result["table"].startswith("selected table (selection score")
-    assert 1 <= result["min_length"] <= result["mean_length"] <= 500
+    # The run's policy: the chunk average (no selection ran; test_eval_table_choice).
+    assert result["table"].startswith("average of the tables")
+    assert 1 <= result["min_length"] <= result["mean_length"] <= 200
     assert 0.0 <= result["success_rate"] <= 1.0
     assert 0.0 < result["mean_abs_angle_deg"] <= result["max_abs_angle_deg"]
     # An episode ends on the first step past a limit, so maxima stay near the limits.
@@ -112,7 +109,7 @@ def test_eval_json_elsewhere_and_same_numbers(
 ) -> None:
     """--json moves the results; the same seed gives the same numbers."""
     target = tmp_path / "sub" / "e.json"
-    args = [str(ckpt), "--episodes", EPISODES, "--seed", "3", "--no-plots", "--json", str(target)]
+    args = [str(ckpt), *EVAL_SHAPE, "--seed", "3", "--no-plots", "--json", str(target)]
     assert eval_main(args) == 0
     again = json.loads(target.read_text())
     # Greedy policy, same seed: the evaluation is deterministic.
@@ -124,7 +121,7 @@ def test_eval_json_elsewhere_and_same_numbers(
 def test_eval_table_choice(ckpt: Path, tmp_path: Path) -> None:
     """--table last evaluates the last table; runs without selection only have that one."""
     target = tmp_path / "last.json"
-    args = [str(ckpt), "--episodes", EPISODES, "--no-plots", "--json", str(target)]
+    args = [str(ckpt), *EVAL_SHAPE, "--no-plots", "--json", str(target)]
     assert eval_main([*args, "--table", "last"]) == 0
     assert json.loads(target.read_text())["table"] == "last table"
     off = TrainConfig(env=EnvConfig(robot="model1"), select_every=0)
@@ -171,17 +168,15 @@ def _bad_args(ckpt: Path, tmp_path: Path, kind: str) -> list[str]:
     return [str(_corrupt(ckpt, tmp_path, kind)), "--no-plots"]
 
 
-@pytest.mark.parametrize(
-    ("kind", "expect"),
-    [
-        ("missing", "no such directory"),
-        ("truncated", "corrupt or truncated"),
-        ("incompatible", "incompatible config"),
-    ],
-)
-def test_bad_input_subprocess(ckpt: Path, tmp_path: Path, kind: str, expect: str) -> None:
-    """eval.py itself: exit 2 and exactly one 'error:' line on stderr, no traceback."""
-    proc = eval_subprocess(_bad_args(ckpt, tmp_path, kind), cwd=tmp_path)
+def test_bad_input_subprocess(ckpt: Path, tmp_path: Path) -> None:
+    """eval.py itself: exit 2 and exactly one 'error:' line on stderr, no traceback.
+
+    One process (each costs an interpreter and JAX start): the truncated checkpoint,
+    whose unread arrays once added asyncio tracebacks at exit; the other damaged inputs
+    run in-process below.
+    """
+    expect = "corrupt or truncated"
+    proc = eval_subprocess(_bad_args(ckpt, tmp_path, "truncated"), cwd=tmp_path)
     lines = [ln for ln in proc.stderr.splitlines() if "warp" not in ln]
     assert proc.returncode == 2, proc.stderr
     # A truncated checkpoint used to add one asyncio traceback per unread array.
@@ -193,6 +188,8 @@ def test_bad_input_subprocess(ckpt: Path, tmp_path: Path, kind: str, expect: str
 @pytest.mark.parametrize(
     ("kind", "expect"),
     [
+        ("missing", "no such directory"),
+        ("incompatible", "incompatible config"),
         ("empty", "no checkpoint in"),
         ("garbage-config", "corrupt or truncated"),
         ("unknown-field", "incompatible config: unknown config field(s): env.legs"),
@@ -235,7 +232,7 @@ def test_robot_mismatch_is_an_error(ckpt: Path, capsys: pytest.CaptureFixture[st
 def test_lqr_baseline_balances_model2(tmp_path: Path) -> None:
     """The LQR-sign baseline survives nearly every model2 episode."""
     out = tmp_path / "lqr.json"
-    args = ["--controller", "lqr", "--robot", "model2", "--episodes", EPISODES, "--json", str(out)]
+    args = ["--controller", "lqr", "--robot", "model2", "--episodes", "16", "--json", str(out)]
     assert eval_main([*args, "--out-dir", str(tmp_path / "figs")]) == 0
     result = json.loads(out.read_text())
     assert result["controller"] == "lqr" and result["checkpoint_step"] is None

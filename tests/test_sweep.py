@@ -12,15 +12,18 @@ from helpers import MJX_TIMEOUT_S, tiny_config
 
 from mjxpend import sweep
 from mjxpend.config import ConfigError
-from mjxpend.trainer import Hyper, hyper_from_config, make_train
+from mjxpend.trainer import Hyper, hyper_from_config
 
 pytestmark = pytest.mark.timeout(MJX_TIMEOUT_S)
 
 
-def test_vmapped_runs_equal_separate_runs(tmp_path) -> None:
-    """Run i of vmap(train) over hyperparameters and seeds equals that run alone."""
-    config = tiny_config(tmp_path, total_steps=8 * 25 * 2)
-    trainer = make_train(config)
+def test_vmapped_runs_equal_separate_runs(tiny_trainer) -> None:
+    """Run i of the sweep's vmap(init), vmap(chunk) equals that run alone (2 chunks).
+
+    The runs alone are the shared trainer's compiled init and chunk (conftest); the
+    sweep's vmapped pair is the only new compile.
+    """
+    trainer = tiny_trainer.trainer
     seeds = jnp.array([0, 1])
     hyper = Hyper(
         eps_min=jnp.array([0.1, 0.01]),
@@ -28,13 +31,18 @@ def test_vmapped_runs_equal_separate_runs(tmp_path) -> None:
         gamma=jnp.array([0.99, 0.9]),
     )
     keys = jax.vmap(jax.random.key)(seeds)
-    batched, _ = jax.jit(jax.vmap(trainer.train))(keys, hyper)
-    single = jax.jit(trainer.train)
+    batched = jax.jit(jax.vmap(trainer.init))(keys)  # as sweep._train_grid builds them
+    chunk = jax.jit(jax.vmap(trainer.chunk))
+    for _ in range(2):
+        batched, _ = chunk(batched, hyper)
     for i in range(2):
         h = jax.tree.map(lambda x, i=i: x[i], hyper)
-        alone, _ = single(jax.random.key(int(seeds[i])), h)
+        alone = tiny_trainer.init(jax.random.key(int(seeds[i])))
+        for _ in range(2):
+            alone, _ = tiny_trainer.chunk(alone, h)
         np.testing.assert_allclose(np.asarray(batched.q[i]), np.asarray(alone.q), atol=1e-5)
         assert int(batched.episodes[i]) == int(alone.episodes)
+        assert int(batched.env_steps[i]) == int(alone.env_steps) == 2 * 25 * 8
     assert not np.allclose(np.asarray(batched.q[0]), np.asarray(batched.q[1]))
 
 

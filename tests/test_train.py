@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from helpers import MJX_TIMEOUT_S, run_script, tiny_config, tiny_flags
 
-from mjxpend import checkpoint, traincli
+from mjxpend import checkpoint, evaluate, traincli
 from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
 from mjxpend.evaluate import rollout
 from mjxpend.qlearning import greedy_policy
@@ -230,9 +230,32 @@ def test_selection_keeps_the_best_table() -> None:
     assert not np.array_equal(seen_keys[0], seen_keys[1])
 
 
-def test_run_selects_the_best_evaluated_table(tmp_path) -> None:
-    """With --select-every 1 the summary's selection is the best per-chunk score."""
-    # 16 episodes: the selection evaluation test_eval's checkpoint compiles too.
+def _fake_episode(policy, params, key, steps, record=None, disturb=None) -> evaluate.Rollout:
+    """An episode without MJX: it lasts ``steps`` if the policy moves forward at a random
+    observation of ``key``, else half; so a table's score depends on the table."""
+    act = policy(jax.random.normal(key, (4,)) * jnp.array([0.02, 0.1, 0.04, 0.3]))
+    zero = jnp.zeros(())
+    return evaluate.Rollout(
+        length=jnp.where(act == 1, steps, steps // 2).astype(jnp.int32),
+        terminated=act != 1,
+        max_abs_angle=zero,
+        mean_abs_angle=zero,
+        max_abs_x=zero,
+        physics_fault=jnp.array(False),
+        trajectory=None,
+        steps=steps,
+    )
+
+
+def test_run_selects_the_best_evaluated_table(tmp_path, monkeypatch) -> None:
+    """With --select-every 1 the summary's selection is the best per-chunk score.
+
+    The selection's episodes are faked (no MJX program to compile): what is checked is
+    the run's choice, saving and reporting of tables; the greedy MJX evaluation itself
+    is eval.py's rollout (tests/test_eval.py) and runs for real in ``-m slow``'s
+    train.py runs with selection.
+    """
+    monkeypatch.setattr(evaluate, "episode", _fake_episode)
     config = tiny_config(tmp_path, select_every=1, select_episodes=16, total_steps=8 * 25 * 3)
     summary = run(config, progress=False, final_eval=0)
     records = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]

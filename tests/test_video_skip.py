@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import EVAL_SHAPE
 
 from mjxpend import video
 from mjxpend.robot import load_model
@@ -37,7 +38,8 @@ runpy.run_path(script, run_name="__main__")
 def test_eval_video_without_gl_prints_only_the_skip_line(tmp_path: Path) -> None:
     """eval.py --video, osmesa without libOSMesa: exit 0, stderr is exactly the skip line."""
     out = tmp_path / "out.json"
-    args = ["--controller", "lqr", "--robot", "model1", "--episodes", "16", "--no-plots"]
+    # EVAL_SHAPE: the rollout the in-process evaluations compiled (the cache serves it).
+    args = ["--controller", "lqr", "--robot", "model1", *EVAL_SHAPE, "--no-plots"]
     proc = subprocess.run(
         ["timeout", "300", sys.executable, "-c", NO_OSMESA, str(ROOT / "eval.py"), *args,
          "--video", "--json", str(out), "--out-dir", str(tmp_path / "e")],
