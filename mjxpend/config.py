@@ -70,7 +70,7 @@ class TrainConfig:
     )
     devices: int = _help(
         "host CPU devices (cores) the envs and tables are sharded over, bit-identical to one; "
-        "0: one per core, the largest divisor of --tables that fits (mjxpend/cores.py)",
+        "0: the largest divisor of --tables up to 2 per core (mjxpend/cores.py)",
         default=0,
     )
     ckpt_every: int = _help("save a checkpoint every this many chunks", default=20)
@@ -203,7 +203,7 @@ def validate(config: TrainConfig) -> TrainConfig:
             config.tables > 0 and config.num_envs % config.tables == 0,
             f"--num-envs {config.num_envs} must be a multiple of --tables {config.tables}",
         ),
-        (config.devices >= 0, f"--devices must be 0 (one per core) or more, got {config.devices}"),
+        (config.devices >= 0, f"--devices must be 0 (automatic) or more, got {config.devices}"),
         (
             config.devices == 0 or config.tables % config.devices == 0,
             f"--devices {config.devices} must divide --tables {config.tables} (each device "

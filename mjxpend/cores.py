@@ -24,6 +24,9 @@ from jax.sharding import Mesh
 from mjxpend.config import ConfigError, TrainConfig
 from mjxpend.distributed import AXIS, DEVICES_PER_SHARD
 
+# Shards per core the automatic choice may use (measured, see shards_for).
+SHARDS_PER_CORE = 2
+
 
 def usable_cores() -> int:
     """CPU cores this process may run on (its affinity mask, not the machine's count)."""
@@ -34,14 +37,20 @@ def usable_cores() -> int:
 
 
 def shards_for(config: TrainConfig, cores: int) -> int:
-    """Shards ``config`` asks for: ``--devices``, or with 0 the most that fit ``cores``.
+    """Shards ``config`` asks for: ``--devices``, or with 0 the most up to 2 per core.
 
     A shard holds whole tables and a whole share of the envs, so the automatic choice is
-    the largest divisor of ``--tables`` (and of ``--num-envs``) not above ``cores``.
+    a divisor of ``--tables`` (and of ``--num-envs``). More shards than cores pay: on
+    2 cores, 256 envs of model2 trained at 44.6k transitions/s on one device, 59.6k on 2
+    shards of 128 and 81.6k on 4 of 64 (``benchmarks/README.md``, "Every core").
     """
     if config.devices:
         return config.devices
-    fits = [d for d in range(1, cores + 1) if config.tables % d == 0 and config.num_envs % d == 0]
+    fits = [
+        d
+        for d in range(1, SHARDS_PER_CORE * cores + 1)
+        if config.tables % d == 0 and config.num_envs % d == 0
+    ]
     return max(fits)
 
 

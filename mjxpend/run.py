@@ -200,10 +200,10 @@ def select_best(
     """
     key = jax.random.fold_in(jax.random.key(seed + SELECT_SEED_OFFSET), chunk)
     # On the host: a table sharded over devices (cores.py) evaluates on one like any other.
-    table = np.asarray(ts.q if table is None else table)  # (K * S, 2)
+    # A host copy, never a view: best_q must not share a buffer the chunk donates.
+    table = np.array(ts.q if table is None else table)  # (K * S, 2)
     score = float(success_rate(np.asarray(evaluate(table, key)), max_steps))
     if score >= float(ts.best_score):
-        # A fresh buffer laid out as the state's own: the chunk donates its input.
         ts = ts.replace(
             best_q=jax.device_put(table, ts.best_q.sharding),
             best_score=jax.device_put(np.float32(score), ts.best_score.sharding),
