@@ -6,6 +6,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+
+from mjxpend import evaluate
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig
 
@@ -98,3 +102,18 @@ class Watched:
         self.out = self.proc.stdout.read()
         self._reader.join(10)
         return self.proc.returncode, "".join(self.lines)
+
+
+def fake_rollout(act: jax.Array, steps: int) -> evaluate.Rollout:
+    """The rollout of an episode without MJX: it lasts ``steps`` if ``act`` is 1, else half."""
+    zero = jnp.zeros(())
+    return evaluate.Rollout(
+        length=jnp.where(act == 1, steps, steps // 2).astype(jnp.int32),
+        terminated=act != 1,
+        max_abs_angle=zero,
+        mean_abs_angle=zero,
+        max_abs_x=zero,
+        physics_fault=jnp.array(False),
+        trajectory=None,
+        steps=steps,
+    )

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import struct
-from helpers import MJX_TIMEOUT_S, run_script
+from helpers import MJX_TIMEOUT_S, fake_rollout, run_script
 
 from mjxpend import evaluate, run, sweep
 from mjxpend.config import TrainConfig
@@ -38,17 +38,7 @@ def fake_episode(
 ) -> evaluate.Rollout:
     """An episode without MJX: full length if the policy picks action 1, else half."""
     act = policy(jnp.zeros(4))
-    zero = jnp.zeros(())
-    return evaluate.Rollout(
-        length=jnp.where(act == 1, steps, steps // 2).astype(jnp.int32),
-        terminated=act != 1,
-        max_abs_angle=zero,
-        mean_abs_angle=zero,
-        max_abs_x=zero,
-        physics_fault=jnp.array(False),
-        trajectory=None,
-        steps=steps,
-    )
+    return fake_rollout(act, steps)
 
 
 def test_success_rate_keeps_the_callers_precision() -> None:

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import MJX_TIMEOUT_S, run_script, tiny_config, tiny_flags
+from helpers import MJX_TIMEOUT_S, fake_rollout, run_script, tiny_config, tiny_flags
 
 from mjxpend import checkpoint, evaluate, traincli
 from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
@@ -234,17 +234,7 @@ def _fake_episode(policy, params, key, steps, record=None, disturb=None) -> eval
     """An episode without MJX: it lasts ``steps`` if the policy moves forward at a random
     observation of ``key``, else half; so a table's score depends on the table."""
     act = policy(jax.random.normal(key, (4,)) * jnp.array([0.02, 0.1, 0.04, 0.3]))
-    zero = jnp.zeros(())
-    return evaluate.Rollout(
-        length=jnp.where(act == 1, steps, steps // 2).astype(jnp.int32),
-        terminated=act != 1,
-        max_abs_angle=zero,
-        mean_abs_angle=zero,
-        max_abs_x=zero,
-        physics_fault=jnp.array(False),
-        trajectory=None,
-        steps=steps,
-    )
+    return fake_rollout(act, steps)
 
 
 def test_run_selects_the_best_evaluated_table(tmp_path, monkeypatch) -> None:
