@@ -111,3 +111,19 @@ def test_sharded_trainer_is_bit_identical_to_one_device() -> None:
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().endswith("identical")
+
+
+def test_shards_follow_tables_and_cores() -> None:
+    """The automatic shard count divides --tables and --num-envs, at most 2 per core."""
+    from mjxpend.config import ConfigError, TrainConfig, validate
+    from mjxpend.cores import shards_for
+
+    assert shards_for(TrainConfig(num_envs=256, tables=4), cores=2) == 4
+    assert shards_for(TrainConfig(num_envs=256, tables=4), cores=1) == 2
+    assert shards_for(TrainConfig(num_envs=256, tables=8), cores=2) == 4
+    assert shards_for(TrainConfig(num_envs=256, tables=1), cores=16) == 1
+    assert shards_for(TrainConfig(num_envs=6, tables=6), cores=2) == 3
+    assert shards_for(TrainConfig(num_envs=256, tables=4, devices=1), cores=2) == 1
+    for bad in (dict(devices=3), dict(devices=-1), dict(tables=2, devices=4)):
+        with pytest.raises(ConfigError, match="--devices"):
+            validate(TrainConfig(num_envs=256, **bad))
