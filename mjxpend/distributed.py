@@ -129,8 +129,11 @@ def train_sharded(config: TrainConfig, mesh: Mesh) -> dict:
         ts, _ = chunk_fn(ts, hyper)
     jax.block_until_ready(ts.q)
     wall = time.perf_counter() - t0
+    # Each process holds only its shards' tables when they split (tables_per_shard).
+    sharded = tables_per_shard(config, mesh.devices.size)
+    q = multihost_utils.process_allgather(ts.q, tiled=True) if sharded else host(ts.q)
     return {
-        "q": host(ts.q),
+        "q": np.asarray(q),  # (K * S, 2) every table
         "episodes": int(host(ts.episodes)),
         "env_steps": int(host(ts.env_steps)),
         "solved": bool(host(ts.solved)),
