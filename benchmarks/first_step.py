@@ -34,16 +34,15 @@ def main(argv: list[str] | None = None) -> int:
     from mjxpend.config import TrainConfig
     from mjxpend.env import EnvConfig
     from mjxpend.run import make_programs
-    from mjxpend.trainer import hyper_from_config
 
     t_import = time.perf_counter()
     config = TrainConfig(
         env=EnvConfig(robot=args.robot), num_envs=args.num_envs, chunk_iters=args.chunk_iters
     )
     # The program train.py runs: on every core (mjxpend.cores), or on one.
-    cores.request_host_devices(cores.shards_for(config, cores.usable_cores()))
+    cores.request_host_devices(config)
     programs = make_programs(config, cores.training_mesh(config))
-    hyper = programs.place(hyper_from_config(config))
+    hyper = programs.hyper
     ts = jax.block_until_ready(programs.init())
     t_setup = time.perf_counter()
     lowered = programs.chunk.lower(ts, hyper)

@@ -46,7 +46,6 @@ from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig, EnvParams
 from mjxpend.robot import ROBOTS, load_model
 from mjxpend.run import make_programs
-from mjxpend.trainer import hyper_from_config, make_train
 
 HERE = Path(__file__).resolve().parent
 
@@ -201,21 +200,14 @@ def bench_train(
     """The jitted training chunk of ``train.py`` (``chunk_iters=steps``) for ``n`` envs.
 
     ``devices`` 0 is ``train.py``'s default (every core, ``mjxpend.cores``); 1 is the
-    same trainer held to one device, so one core.
+    same trainer held to one device, so one core. ``params`` gives the physics-step count.
     """
     config = train_config(env_config, n, steps, devices)
     mesh = cores.training_mesh(config)
-    programs = make_programs(config, mesh) if mesh is not None else None
-    if programs is None:
-        trainer = make_train(config, params=params)
-        hyper = hyper_from_config(config)
-        ts = jax.block_until_ready(jax.jit(trainer.init)(jax.random.key(0)))
-        # Donation as in mjxpend.run, so memory traffic matches the real trainer.
-        chunk = jax.jit(trainer.chunk, donate_argnums=0)
-    else:
-        hyper = programs.place(hyper_from_config(config))
-        ts = jax.block_until_ready(programs.init())
-        chunk = programs.chunk
+    # train.py's own programs (donation included, so memory traffic matches).
+    programs = make_programs(config, mesh)
+    hyper, chunk = programs.hyper, programs.chunk
+    ts = jax.block_until_ready(programs.init())
     compiled, lower_s, compile_s = _compile(chunk, ts, hyper)
     holder = [ts]
 
@@ -703,7 +695,7 @@ def main(argv: list[str] | None = None) -> int:
     # The host devices train.py's default uses, before anything starts JAX.
     env_config = EnvConfig(robot=args.robot)
     default = train_config(env_config, ref_n, 1, devices=0)
-    cores.request_host_devices(cores.shards_for(default, cores.usable_cores()))
+    cores.request_host_devices(default)
     mj_model = load_model(args.robot)
     opt = mj_model.opt
     result: dict[str, Any] = {

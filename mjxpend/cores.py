@@ -54,13 +54,14 @@ def shards_for(config: TrainConfig, cores: int) -> int:
     return max(fits)
 
 
-def request_host_devices(shards: int) -> bool:
-    """Ask JAX for the host devices ``shards`` shards need; False once JAX has started.
+def request_host_devices(config: TrainConfig) -> bool:
+    """Ask JAX for the host devices ``config``'s shards need; False once JAX has started.
 
     Must run before the first JAX computation of the process (``train.py`` calls it
     right after parsing its flags); later, the device count is fixed and the run uses
     what there is.
     """
+    shards = shards_for(config, usable_cores())
     if shards <= 1:
         return True
     try:

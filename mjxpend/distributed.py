@@ -19,8 +19,9 @@ import json
 import socket
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -31,7 +32,14 @@ from jax.sharding import PartitionSpec as P
 from mjxpend.cli import build_parser, config_from_args, fail
 from mjxpend.config import ConfigError, TrainConfig, validate
 from mjxpend.env import make_params
-from mjxpend.trainer import StepLog, TrainState, hyper_from_config, make_train, tables_per_shard
+from mjxpend.trainer import (
+    Hyper,
+    StepLog,
+    TrainState,
+    hyper_from_config,
+    make_train,
+    tables_per_shard,
+)
 
 AXIS = "envs"
 # Host devices per shard in one process: one runs the shard, one keeps a pool thread free.
@@ -58,11 +66,18 @@ def log_specs() -> StepLog:
     return StepLog(done=per_env, returns=per_env, fault=per_env, epsilon=P(), alpha=P())
 
 
-def make_sharded(config: TrainConfig, mesh: Mesh):
-    """(init(seed), chunk(ts, hyper), params, state specs) jitted over ``mesh``.
+class Sharded(NamedTuple):
+    """A trainer's programs jitted over a mesh, with the state's layout."""
 
-    ``seed`` is an int32 array.
-    """
+    init: Callable[[jax.Array], TrainState]  # int32 seed -> fresh state
+    chunk: Callable[[TrainState, Hyper], tuple[TrainState, StepLog]]  # donates its state
+    params: Any  # host (numpy) env params the programs close over
+    template: TrainState  # global shapes of a state
+    spec: TrainState  # its partition specs
+
+
+def make_sharded(config: TrainConfig, mesh: Mesh) -> Sharded:
+    """The init and chunk of ``config``'s trainer, jitted over ``mesh``."""
     shards = mesh.devices.size
     # Host (numpy) constants: a closed-over device array would be committed to one
     # process's device, which multi-process jit refuses.
@@ -72,7 +87,8 @@ def make_sharded(config: TrainConfig, mesh: Mesh):
     trainer = make_train(config, params=params, axis_name=AXIS, num_shards=shards)
     # Axis primitives need the mesh, so take the state's structure from an unsharded twin.
     twin = make_train(config, params=trainer.params)
-    ts_spec = specs(jax.eval_shape(twin.init, jax.random.key(0)), config, shards)
+    template = jax.eval_shape(twin.init, jax.random.key(0))
+    ts_spec = specs(template, config, shards)
 
     def init(seed: jax.Array) -> TrainState:
         return trainer.init(jax.random.key(seed))
@@ -91,12 +107,25 @@ def make_sharded(config: TrainConfig, mesh: Mesh):
         ),
         donate_argnums=0,
     )
-    return init_fn, chunk_fn, trainer.params, ts_spec
+    return Sharded(init_fn, chunk_fn, trainer.params, template, ts_spec)
 
 
 def place(mesh: Mesh, tree: Any, spec: Any) -> Any:
     """Host (or single-device) arrays laid out over ``mesh`` as ``spec`` says."""
     return jax.device_put(tree, jax.tree.map(lambda p: NamedSharding(mesh, p), spec))
+
+
+def laid_out_like(reference: Any, tree: Any) -> Any:
+    """``tree``'s values with ``reference``'s layout (a fresh state of the same program).
+
+    The layout the sharded init gives MJX's empty ``(B, 0)`` fields is not always the
+    one their partition spec names, and the chunk's compiled program keeps whatever it
+    was first called with; an empty array holds no values, so the reference's own is
+    taken.
+    """
+    return jax.tree.map(
+        lambda ref, x: ref if x.size == 0 else jax.device_put(x, ref.sharding), reference, tree
+    )
 
 
 def replicated(mesh: Mesh, value: np.ndarray) -> jax.Array:
@@ -113,7 +142,7 @@ def host(x: jax.Array) -> np.ndarray:
 
 def train_sharded(config: TrainConfig, mesh: Mesh) -> dict:
     """Run ``config.num_chunks`` chunks sharded over ``mesh``; return final figures."""
-    init_fn, chunk_fn, _, _ = make_sharded(config, mesh)
+    init_fn, chunk_fn = make_sharded(config, mesh)[:2]
     hyper = jax.tree.map(lambda x: replicated(mesh, np.asarray(x)), hyper_from_config(config))
     seed = replicated(mesh, np.int32(config.seed))
     # Compile everything before the first collective and meet at a barrier: gloo gives

@@ -29,7 +29,7 @@ from mjxpend.evaluate import (
     greedy_summary,
     success_rate,
 )
-from mjxpend.trainer import TrainState, hyper_from_config, make_train, policy_table
+from mjxpend.trainer import Hyper, TrainState, hyper_from_config, make_train, policy_table
 
 # Selection evaluations draw their own starts: the final evaluation stays independent.
 SELECT_SEED_OFFSET = 20_011
@@ -228,10 +228,11 @@ class Programs:
     """The run's training functions, on one device or sharded over a mesh (``cores``)."""
 
     params: Any
+    hyper: Hyper  # the config's hyperparameters, laid out where the chunk expects them
     init: Callable[[], TrainState]  # the fresh state of the config's seed
-    chunk: Callable[[TrainState, Any], tuple[TrainState, Any]]  # jitted, donates its state
-    template: TrainState  # shapes of a state (global shapes when sharded)
-    place: Callable[[Any], Any]  # host arrays (a restored state, the hyperparameters) onto it
+    chunk: Callable[[TrainState, Hyper], tuple[TrainState, Any]]  # jitted, donates its state
+    template: Callable[[], TrainState]  # shapes of a state (global when sharded), for restore
+    place_state: Callable[[TrainState], TrainState]  # a restored (host) state onto the devices
     mesh: Mesh | None  # the devices it is sharded over; None: one device
 
     @property
@@ -242,30 +243,32 @@ class Programs:
 
 def make_programs(config: TrainConfig, mesh: Mesh | None) -> Programs:
     """Init and chunk for ``config``: plain jit on one device, ``shard_map`` over ``mesh``."""
+    key = jax.random.key(config.seed)
     if mesh is None:
         trainer = make_train(config)
         return Programs(
             params=trainer.params,
-            init=lambda: jax.jit(trainer.init)(jax.random.key(config.seed)),
+            hyper=hyper_from_config(config),
+            init=lambda: jax.jit(trainer.init)(key),
             chunk=jax.jit(trainer.chunk, donate_argnums=0),
-            template=jax.eval_shape(trainer.init, jax.random.key(config.seed)),
-            place=lambda tree: tree,
+            template=lambda: jax.eval_shape(trainer.init, key),
+            place_state=lambda ts: ts,
             mesh=None,
         )
-    init_fn, chunk_fn, params, spec = distributed.make_sharded(config, mesh)
-    template = jax.eval_shape(make_train(config, params=params).init, jax.random.key(0))
+    sharded = distributed.make_sharded(config, mesh)
+    hyper = hyper_from_config(config)
 
-    def place(tree: Any) -> Any:
-        if isinstance(tree, TrainState):
-            return distributed.place(mesh, tree, spec)
-        return distributed.place(mesh, tree, jax.tree.map(lambda _: distributed.P(), tree))
+    def init() -> TrainState:
+        return sharded.init(distributed.replicated(mesh, np.int32(config.seed)))
 
     return Programs(
-        params=jax.tree.map(jax.numpy.asarray, params),  # host constants -> device 0, for eval
-        init=lambda: init_fn(distributed.replicated(mesh, np.int32(config.seed))),
-        chunk=chunk_fn,
-        template=template,
-        place=place,
+        params=jax.tree.map(jax.numpy.asarray, sharded.params),  # host constants -> device 0
+        hyper=distributed.place(mesh, hyper, jax.tree.map(lambda _: distributed.P(), hyper)),
+        init=init,
+        chunk=sharded.chunk,
+        template=lambda: sharded.template,
+        # A restored state takes a fresh one's layout: the one the chunk is compiled for.
+        place_state=lambda ts: distributed.laid_out_like(init(), ts),
         mesh=mesh,
     )
 
@@ -306,7 +309,7 @@ def restore_or_init(
             "--resume config does not match the checkpoint in "
             f"{config.ckpt_dir}: {', '.join(diff)} differ"
         )
-    ts = programs.place(checkpoint.unflatten_state(flat, programs.template))
+    ts = programs.place_state(checkpoint.unflatten_state(flat, programs.template()))
     metrics.truncate_after(metrics_path, int(ts.iteration))
     print(f"resumed from step {step} ({int(ts.env_steps):,} env steps)", file=sys.stderr)
     return ts, mngr
@@ -476,7 +479,7 @@ def _run_locked(
 ) -> dict:
     t_start = time.perf_counter()
     programs = make_programs(config, cores.training_mesh(config))
-    hyper = programs.place(hyper_from_config(config))
+    hyper = programs.hyper
     ts, mngr = restore_or_init(config, out, programs)
     checkpoint.write_json_atomic(out / "config.json", dataclasses.asdict(config))
 

@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             print_sweep(config)
             return 0
         # Before anything starts JAX: the host devices of every core (cores.py).
-        cores.request_host_devices(cores.shards_for(config, cores.usable_cores()))
+        cores.request_host_devices(config)
         summary = run(config)
     except (ConfigError, CheckpointError) as err:
         fail(str(err), EXIT_USAGE)

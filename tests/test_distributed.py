@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import socket
 import subprocess
 import sys
@@ -76,7 +78,7 @@ ref = checkpoint.flatten_state(ts)
 assert int(ts.episodes) > 0 and np.any(ref["q"] != cfg.q_start)
 for d in (2, 4):
     mesh = Mesh(np.array(jax.devices()[:d]), (distributed.AXIS,))
-    init_fn, chunk_fn, _, spec = distributed.make_sharded(cfg, mesh)
+    init_fn, chunk_fn = distributed.make_sharded(cfg, mesh)[:2]
     h = distributed.place(mesh, hyper, jax.tree.map(lambda _: distributed.P(), hyper))
     st = init_fn(distributed.replicated(mesh, np.int32(0)))
     st, _ = chunk_fn(st, h)
@@ -127,3 +129,24 @@ def test_shards_follow_tables_and_cores() -> None:
     for bad in (dict(devices=3), dict(devices=-1), dict(tables=2, devices=4)):
         with pytest.raises(ConfigError, match="--devices"):
             validate(TrainConfig(num_envs=256, **bad))
+
+
+@pytest.mark.slow  # three train.py processes, each compiling the sharded programs
+def test_train_py_resumes_on_every_core_bit_for_bit(tmp_path) -> None:
+    """train.py's default (sharded) run: N steps, then --resume to 2N, equals 2N at once."""
+    from helpers import run_script, tiny_flags
+
+    from mjxpend import checkpoint
+
+    for args in (
+        tiny_flags(tmp_path / "split", 400),
+        [*tiny_flags(tmp_path / "split", 800), "--resume"],
+        tiny_flags(tmp_path / "whole", 800),
+    ):
+        out = run_script(["train.py", *args], timeout=MJX_TIMEOUT_S)
+        assert out.returncode == 0, out.stderr[-3000:]
+    summary = json.loads((tmp_path / "whole" / "summary.json").read_text())
+    assert summary["devices"] > 1 or os.cpu_count() == 1  # the sharded path ran
+    _, split, _, _ = checkpoint.load(tmp_path / "split")
+    _, whole, _, _ = checkpoint.load(tmp_path / "whole")
+    assert [k for k in whole if not np.array_equal(split[k], whole[k])] == []
