@@ -78,7 +78,7 @@ class TrainConfig:
         "final epsilon ('paper': the paper's value for the robot)", default=0.3
     )
     alpha_min: float | None = _help(
-        "final alpha ('paper': the paper's value for the robot)", default=0.002
+        "final alpha ('paper': the paper's value for the robot)", default=0.001
     )
     gamma: float = _help("discount factor", default=0.99)
     eps_decay_steps: int = _help(
@@ -95,7 +95,7 @@ class TrainConfig:
     count_alpha: bool = _help(
         "per-cell rate never below the sample average 1/(visits+1), so rare cells keep "
         "learning after alpha decays (docs/learning.md)",
-        default=False,
+        default=True,
     )
     td_operator: str = _help(
         f"TD target: {', '.join(TD_OPERATORS)} (max = paper eq. 5; others: docs/learning.md)",
@@ -231,8 +231,8 @@ def validate(config: TrainConfig) -> TrainConfig:
             f"--n-step must be in 1..{MAX_N_STEP}, got {config.n_step}",
         ),
         (
-            config.n_step == 1 or config.td_operator == "max",
-            f"--td-operator {config.td_operator} needs --n-step 1",
+            config.n_step == 1 or config.td_operator != "consistent",
+            "--td-operator consistent needs --n-step 1",
         ),
         (0.0 <= config.al_beta < 1.0, f"--al-beta must be in [0, 1), got {config.al_beta}"),
         (config.schedule in SCHEDULES, f"--schedule must be one of {', '.join(SCHEDULES)}"),
@@ -298,8 +298,9 @@ def preset_config(name: str) -> TrainConfig:
     """The base config a ``--preset`` names (flags given beside it override its fields).
 
     ``default`` is ``TrainConfig()``. ``paper`` is the paper's setup: Table 2's
-    per-robot eps/alpha minimums, the one-step TD target of eq. 5, 500-step training
-    episodes, one table (its last state is the policy), and a stop once the criterion
+    per-robot eps/alpha minimums, the one-step TD target of eq. 5 with one alpha for
+    every cell, 500-step training episodes, one table (its last state is the policy),
+    and a stop once the criterion
     holds (the eps/alpha decays of one table: every transition updates it).
     """
     if name == "default":
@@ -310,6 +311,7 @@ def preset_config(name: str) -> TrainConfig:
             eps_min=None,
             alpha_min=None,
             n_step=1,
+            count_alpha=False,
             tables=1,
             average_chunks=0,
             eps_decay_steps=200_000,

@@ -70,8 +70,17 @@ def td_targets(
         bootstrap = jnp.where(next_state == state, q[state, action], bootstrap)  # (B,)
     target = reward + gamma * jnp.where(terminated, 0.0, bootstrap)  # (B,)
     if operator == "advantage":
-        target = target - beta * (jnp.max(q[state], axis=-1) - q[state, action])  # (B,)
+        target = target - advantage_gap(q, state, action, beta)  # (B,)
     return target
+
+
+def advantage_gap(q: jax.Array, state: jax.Array, action: jax.Array, beta: float) -> jax.Array:
+    """(B,) ``beta * (max_b Q(s, b) - Q(s, a))``: what advantage learning takes off a target.
+
+    It widens the gap between the greedy action and the other one at the fixed point
+    (by about 1 / (1 - beta)), so aliasing inside a coarse cell flips fewer argmaxes.
+    """
+    return beta * (jnp.max(q[state], axis=-1) - q[state, action])
 
 
 def in_episode(done: jax.Array) -> jax.Array:

@@ -18,6 +18,7 @@ from flax import struct
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig
 from mjxpend.qlearning import (
+    advantage_gap,
     discretize,
     in_episode,
     nstep_targets,
@@ -237,6 +238,8 @@ def batch_targets(
     target = nstep_targets(
         q, history.reward, history.terminated, history.done, history.next_state, gamma
     )
+    if config.td_operator == "advantage":
+        target = target - advantage_gap(q, history.state[0], history.action[0], config.al_beta)
     # The oldest transition learns once the window is full, unless a physics fault lies
     # inside its episode's part of the window.
     faulty = jnp.any(history.fault & in_episode(history.done), axis=0)  # (B,)

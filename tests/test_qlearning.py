@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,7 +11,7 @@ import pytest
 
 from mjxpend.config import TrainConfig
 from mjxpend.qlearning import discretize, nstep_targets, select_action, td_targets, td_update
-from mjxpend.trainer import hyper_from_config, schedules, update_recent
+from mjxpend.trainer import History, batch_targets, hyper_from_config, schedules, update_recent
 
 BINS = (2, 3, 4, 5)
 RANGES = jnp.array([1.0, 1.0, 2.0, 0.5])
@@ -174,3 +176,36 @@ def test_nstep_targets_hand_computed() -> None:
     np.testing.assert_allclose(
         np.asarray(one), np.asarray(td_targets(q, reward[0], nxt[0], terminated[0], g))
     )
+
+
+def test_nstep_advantage_learning_takes_the_gap_off_the_oldest_transition() -> None:
+    """With n-step targets, advantage learning subtracts beta * gap at the window's oldest cell."""
+    q = jnp.array([[1.0, 3.0], [5.0, 2.0], [0.0, 4.0]])
+    history = History(
+        state=jnp.array([[0, 1], [2, 2]]),  # (n=2, B=2), oldest first
+        action=jnp.array([[0, 0], [1, 1]]),
+        reward=jnp.ones((2, 2)),
+        terminated=jnp.zeros((2, 2), bool),
+        done=jnp.zeros((2, 2), bool),
+        next_state=jnp.array([[2, 2], [1, 0]]),
+        fault=jnp.zeros((2, 2), bool),
+    )
+    stepped = SimpleNamespace(  # the fields of an env State that batch_targets reads
+        reward=jnp.ones(2),
+        terminated=jnp.zeros(2, bool),
+        truncated=jnp.zeros(2, bool),
+        physics_fault=jnp.zeros(2, bool),
+    )
+    cells, acts, nxt = jnp.array([1, 0]), jnp.array([1, 0]), jnp.array([0, 1])
+
+    def targets(operator: str) -> np.ndarray:
+        config = TrainConfig(n_step=2, td_operator=operator, al_beta=0.5)
+        args = (q, history, jnp.asarray(5), cells, acts, stepped, nxt, 0.9)
+        _, batch = batch_targets(config, *args)
+        return np.asarray(batch.target)
+
+    # After the push the oldest transitions are env 0 in cell 2 taking action 1 (gap 0)
+    # and env 1 in cell 2 taking action 1 (gap 0): advantage learning changes nothing.
+    np.testing.assert_allclose(targets("advantage"), targets("max"), rtol=1e-6)
+    history = history.replace(action=jnp.array([[0, 0], [0, 0]]))  # now gap 4 - 0 = 4
+    np.testing.assert_allclose(targets("advantage"), targets("max") - 0.5 * 4.0, rtol=1e-6)

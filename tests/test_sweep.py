@@ -79,4 +79,4 @@ def test_hyper_from_config_resolves_paper_defaults(tmp_path) -> None:
     assert float(h.eps_min) == pytest.approx(0.1) and float(h.alpha_min) == pytest.approx(0.1)
     # The defaults are the balance round's, the same for both robots.
     h = hyper_from_config(tiny_config(tmp_path))
-    assert float(h.eps_min) == pytest.approx(0.3) and float(h.alpha_min) == pytest.approx(0.002)
+    assert float(h.eps_min) == pytest.approx(0.3) and float(h.alpha_min) == pytest.approx(0.001)
