@@ -194,8 +194,15 @@ def td_targets_np(
         bootstrap = np.where(next_state == state, q[state, action], bootstrap)  # (B,)
     target = reward + gamma * np.where(terminated, 0.0, bootstrap)  # (B,)
     if operator == "advantage":
-        target = target - beta * (np.max(q[state], axis=-1) - q[state, action])  # (B,)
+        target = target - advantage_gap_np(q, state, action, beta)  # (B,)
     return target
+
+
+def advantage_gap_np(
+    q: np.ndarray, state: np.ndarray, action: np.ndarray, beta: float
+) -> np.ndarray:
+    """Numpy port of ``qlearning.advantage_gap``: ``beta * (max_b Q(s, b) - Q(s, a))`` (B,)."""
+    return beta * (q[state].max(axis=-1) - q[state, action])
 
 
 def in_episode_np(done: np.ndarray) -> np.ndarray:
@@ -583,6 +590,8 @@ class NativeTrainer:
         target = nstep_targets_np(
             self.q, h["reward"], h["terminated"], h["done"], h["next_state"], cfg.gamma
         )
+        if cfg.td_operator == "advantage":
+            target = target - advantage_gap_np(self.q, h["state"][0], h["action"][0], cfg.al_beta)
         # The oldest transition learns once the window is full, unless a physics fault
         # lies inside its episode's part of the window.
         faulty = np.any(h["fault"] & in_episode_np(h["done"]), axis=0)  # (B,)

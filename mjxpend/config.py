@@ -93,8 +93,8 @@ class TrainConfig:
         default="sequential",
     )
     count_alpha: bool = _help(
-        "per-cell rate never below the sample average 1/(visits+1), so rare cells keep "
-        "learning after alpha decays (docs/learning.md)",
+        "per-cell rate never below the sample average's n/(visits+1+n), so rare cells "
+        "keep learning after alpha decays (off in --preset paper; docs/learning.md)",
         default=True,
     )
     td_operator: str = _help(
@@ -300,8 +300,8 @@ def preset_config(name: str) -> TrainConfig:
     ``default`` is ``TrainConfig()``. ``paper`` is the paper's setup: Table 2's
     per-robot eps/alpha minimums, the one-step TD target of eq. 5 with one alpha for
     every cell, 500-step training episodes, one table (its last state is the policy),
-    and a stop once the criterion
-    holds (the eps/alpha decays of one table: every transition updates it).
+    and a stop once the criterion holds (the eps/alpha decays of one table: every
+    transition updates it).
     """
     if name == "default":
         return TrainConfig()

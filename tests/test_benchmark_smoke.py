@@ -19,7 +19,7 @@ from mjxpend import controller
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig
-from mjxpend.qlearning import discretize, nstep_targets, td_update
+from mjxpend.qlearning import advantage_gap, discretize, nstep_targets, td_update
 from mjxpend.robot import load_model
 from mjxpend.trainer import hyper_from_config, schedules
 
@@ -264,6 +264,10 @@ def test_batched_peer_update_matches_jax() -> None:
         jnp.float32(0.9),
     )
     np.testing.assert_allclose(got, want, rtol=1e-5)
+    # The advantage-learning gap the n-step target of either trainer subtracts.
+    cells, acts = next_state[0], rng.integers(0, 2, b)
+    gap = advantage_gap(jnp.asarray(q0, jnp.float32), jnp.asarray(cells), jnp.asarray(acts), 0.9)
+    np.testing.assert_allclose(peer.advantage_gap_np(q0, cells, acts, 0.9), gap, rtol=1e-5)
 
 
 def test_batched_trainer_learns_into_its_tables() -> None:
