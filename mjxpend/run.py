@@ -60,6 +60,11 @@ class StopFlag:
     more is saved, and the newest complete checkpoint stays as it was. Inside
     ``critical()`` (a checkpoint being written) that is deferred until the write ends,
     so a signal never leaves a save half done.
+
+    Python runs a handler wherever the main thread is, a garbage-collector callback
+    included (jax registers one); an exception raised there is "ignored" with a printed
+    traceback and the run would go on. So the unraisable hook drops this one silently
+    and ``check()``, called where the loop can stop, raises it again.
     """
 
     def __init__(self) -> None:
@@ -67,12 +72,25 @@ class StopFlag:
         self.defer = False
         self._critical = 0
         self._pending: int | None = None
+        self._raised: int | None = None
         self._old: dict[int, Any] = {}
+        self._old_hook: Callable[[Any], Any] = sys.unraisablehook
 
     def __enter__(self) -> StopFlag:
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._old[sig] = signal.signal(sig, self._handle)
+        self._old_hook = sys.unraisablehook
+        sys.unraisablehook = self._unraisable
         return self
+
+    def _unraisable(self, unraisable: Any) -> None:
+        if not isinstance(unraisable.exc_value, StoppedBySignalError):
+            self._old_hook(unraisable)
+
+    def check(self) -> None:
+        """Raise a stop again whose first raise library code swallowed (see the class)."""
+        if self._raised is not None:
+            raise StoppedBySignalError(self._raised)
 
     def _handle(self, signum: int, frame: Any) -> None:
         name = signal.Signals(signum).name
@@ -91,6 +109,7 @@ class StopFlag:
             message = f"\n{name}: waiting for the checkpoint being written"
             print(message, file=sys.stderr, flush=True)
             return
+        self._raised = signum
         raise StoppedBySignalError(signum)
 
     @contextlib.contextmanager
@@ -107,6 +126,7 @@ class StopFlag:
     def __exit__(self, *exc: Any) -> None:
         for sig, old in self._old.items():
             signal.signal(sig, old)
+        sys.unraisablehook = self._old_hook
 
 
 def _chunk_record(ts: TrainState, log: Any, chunk: int, sps: float, wall: float) -> dict[str, Any]:
@@ -342,6 +362,7 @@ def train_chunks(
     )
     # The state came from this step's checkpoint (or, at 0, from init): nothing to save yet.
     last_saved = int(ts.iteration)
+    stop.check()  # a signal while compiling: stop before the first chunk, nothing saved
     stop.defer = True
     try:
         for chunk in range(start_chunk, config.num_chunks):
@@ -350,6 +371,7 @@ def train_chunks(
             t0 = time.perf_counter()
             ts, log = chunk_fn(ts, hyper)
             jax.block_until_ready(ts.q)
+            stop.check()  # a second signal mid-chunk: stop without saving this chunk
             dt = time.perf_counter() - t0
             prog.train_s += dt
             sps = config.chunk_iters * config.num_envs / dt

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import gc
 import io
 import json
 import os
@@ -11,6 +12,7 @@ import re
 import shutil
 import signal
 import socket
+import sys
 import time
 from pathlib import Path
 
@@ -24,7 +26,7 @@ from hypothesis import strategies as st
 from mjxpend import checkpoint, distributed, evalcli, metrics, traincli
 from mjxpend.checkpoint import LockError
 from mjxpend.config import ConfigError, TrainConfig, validate
-from mjxpend.run import NothingToTrainError, run
+from mjxpend.run import NothingToTrainError, StopFlag, StoppedBySignalError, run
 
 CHUNK = 8 * 25  # env steps per chunk of the tiny config
 
@@ -113,6 +115,40 @@ def test_signal_while_compiling_exits_130_without_a_checkpoint(tmp_path) -> None
     assert "Traceback" not in err and "stopped; --resume continues" in err
     assert not checkpoint.has_checkpoints(out)
     assert not (out / "summary.json").exists()
+
+
+def test_a_signal_inside_a_gc_callback_is_silent_and_stops_at_the_next_check(
+    monkeypatch,
+) -> None:
+    """CI saw SIGINT land in jax's gc callback: an ignored traceback, then a run went on.
+
+    The stop must not reach the unraisable hook, and ``check()`` must raise it again; any
+    other exception swallowed in a callback still reaches the hook as before.
+    """
+    seen: list[BaseException] = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: seen.append(u.exc_value))
+
+    def kill_in_callback(phase: str, info: dict) -> None:
+        if phase == "start":
+            os.kill(os.getpid(), signal.SIGINT)  # Python runs the handler here, in the callback
+
+    def fail_in_callback(phase: str, info: dict) -> None:
+        if phase == "start":
+            raise ValueError("an unrelated failure")
+
+    with StopFlag() as stop:
+        stop.check()  # no signal yet: nothing to raise
+        for callback in (kill_in_callback, fail_in_callback):
+            gc.callbacks.append(callback)
+            try:
+                gc.collect()
+            finally:
+                gc.callbacks.remove(callback)
+        assert stop.signal == signal.SIGINT
+        with pytest.raises(StoppedBySignalError):
+            stop.check()
+    assert [type(e) for e in seen] == [ValueError], seen
+    assert sys.unraisablehook is not stop._unraisable  # restored on exit
 
 
 @pytest.mark.slow
