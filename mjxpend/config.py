@@ -112,7 +112,9 @@ class TrainConfig:
         "optimistic)",
         default=None,
     )
-    bins: tuple[int, ...] = _help("bins per observation dimension x,v,c,w", default=(6, 6, 16, 16))
+    bins: tuple[int, ...] = _help(
+        "bins per observation dimension x,v,c,w (docs/learning.md)", default=(8, 6, 16, 16)
+    )
     obs_range: tuple[float, ...] = _help(
         "half-width of the binned range per dimension, SI units (m, m/s, rad, rad/s)",
         default=(0.042, 0.12, 0.02, 0.267),
@@ -292,6 +294,9 @@ def validate(config: TrainConfig) -> TrainConfig:
 
 
 PRESETS: tuple[str, ...] = ("default", "paper")
+# The layout the paper preset's README numbers were measured with (the default until the
+# x bins went from 6 to 8); the paper's own coarse bins never learn here (docs/learning.md).
+PAPER_PRESET_BINS: tuple[int, ...] = (6, 6, 16, 16)
 
 
 def preset_config(name: str) -> TrainConfig:
@@ -314,6 +319,7 @@ def preset_config(name: str) -> TrainConfig:
             count_alpha=False,
             tables=1,
             average_chunks=0,
+            bins=PAPER_PRESET_BINS,
             eps_decay_steps=200_000,
             alpha_decay_steps=400_000,
             stop_when_solved=True,

@@ -14,7 +14,13 @@ import pytest
 from helpers import EVAL_SHAPE
 
 from mjxpend import checkpoint, cli, evalcli
-from mjxpend.config import PAPER_EPISODE_STEPS, ConfigError, TrainConfig, preset_config
+from mjxpend.config import (
+    PAPER_EPISODE_STEPS,
+    PAPER_PRESET_BINS,
+    ConfigError,
+    TrainConfig,
+    preset_config,
+)
 from mjxpend.evaluate import typical_and_worst
 from mjxpend.qlearning import greedy_policy, vote
 from mjxpend.trainer import criterion_return
@@ -78,7 +84,9 @@ def test_paper_preset_fields() -> None:
     paper = preset_config("paper")
     assert (paper.eps_min, paper.alpha_min) == (None, None)
     assert (paper.n_step, paper.tables, paper.env.max_steps) == (1, 1, PAPER_EPISODE_STEPS)
-    assert paper.stop_when_solved
+    assert paper.stop_when_solved and not paper.count_alpha
+    # The layout its README numbers were measured with, not the default's finer x bins.
+    assert paper.bins == PAPER_PRESET_BINS != TrainConfig().bins
     parser = cli.build_parser("train.py", "test")
     config = cli.config_from_args(parser.parse_args(["--preset", "paper", "--robot", "model1"]))
     assert (config.eps_final, config.alpha_final) == (0.1, 0.1)  # the paper's model1 values
