@@ -82,8 +82,9 @@ def print_summary(config: TrainConfig, summary: dict[str, Any]) -> None:
         )
         if summary["balance_success_rate"] < BALANCE_TARGET:
             print(
-                f"balance below {BALANCE_TARGET:.2f}: docs/learning.md (Balance) has what was "
-                "measured, and the flags that buy more (--total-steps, --tables)"
+                f"balance below {BALANCE_TARGET:.2f}: docs/learning.md (Balance) has what each "
+                "lever bought; there a larger --total-steps or --tables did not lift the worst "
+                "seeds, and the other seeds of the same command did better: try another --seed"
             )
     print(f"wrote {config.ckpt_dir}")
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from helpers import EVAL_SHAPE
 
-from mjxpend import checkpoint, cli, evalcli
+from mjxpend import checkpoint, cli, evalcli, traincli
 from mjxpend.config import (
     PAPER_EPISODE_STEPS,
     PAPER_PRESET_BINS,
@@ -170,3 +170,19 @@ def test_chunk_average_is_the_policy(tiny_trainer: SimpleNamespace) -> None:
     assert checkpoint.choose_table(config, flat, "last")[0] is flat["q"]
     off = dataclasses.replace(config, average_chunks=0)
     assert checkpoint.choose_table(off, flat, "selected")[1] == "last table"
+
+
+@pytest.mark.parametrize("rate", [0.94, 0.95])
+def test_summary_hint_below_the_balance_target_names_the_measured_remedy(rate, capsys) -> None:
+    """Below the 0.95 balance target train.py points to another --seed, not more budget."""
+    summary = dict(
+        robot="model2", seed=4, solved=True, solved_at_episode=4732, episodes=6784,
+        env_steps=4_006_400, wall_s=100.0, compile_s=4.0, train_s=70.0, sps=57_000.0,
+        greedy_success_rate=0.97, greedy_episodes=100, balance_success_rate=rate,
+        balance_seconds=60.0, balance_median_s=60.0,
+    )  # fmt: skip
+    traincli.print_summary(TrainConfig(), summary)
+    out = capsys.readouterr().out
+    assert f"balance: {rate:.2f} of 100 fresh 60 s episodes" in out
+    hinted = "try another --seed" in out
+    assert hinted == (rate < traincli.BALANCE_TARGET), out
