@@ -82,9 +82,8 @@ def print_summary(config: TrainConfig, summary: dict[str, Any]) -> None:
         )
         if summary["balance_success_rate"] < BALANCE_TARGET:
             print(
-                f"balance below {BALANCE_TARGET:.2f}: docs/learning.md (Balance) has what each "
-                "lever bought; there a larger --total-steps or --tables did not lift the worst "
-                "seeds, and the other seeds of the same command did better: try another --seed"
+                f"balance below {BALANCE_TARGET:.2f}: try another --seed (docs/learning.md, "
+                "Balance: a larger --total-steps or --tables did not lift the worst seeds)"
             )
     print(f"wrote {config.ckpt_dir}")
 
