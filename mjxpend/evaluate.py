@@ -26,7 +26,7 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from mjxpend import env as envlib
-from mjxpend.config import TrainConfig
+from mjxpend.config import PAPER_EPISODE_STEPS, TrainConfig
 from mjxpend.qlearning import greedy_policy
 
 Policy = Callable[[jax.Array], jax.Array]  # observation (4,) -> action ()
@@ -233,6 +233,13 @@ def summarize(res: Rollout, control_dt: float) -> dict[str, Any]:
         "min_length": int(np.min(length)),
         "max_length": int(np.max(length)),
         "success_rate": float(success_rate(length, res.steps)),
+        # An evaluation episode is decided by its start key (no exploration): surviving
+        # the first 500 steps of a longer one is surviving the paper's episode from it.
+        "paper_episode_success_rate": (
+            float(success_rate(length, PAPER_EPISODE_STEPS))
+            if res.steps >= PAPER_EPISODE_STEPS
+            else None
+        ),
         "mean_abs_angle_deg": float(np.rad2deg(np.mean(np.asarray(res.mean_abs_angle)))),
         "max_abs_angle_deg": float(np.rad2deg(np.max(np.asarray(res.max_abs_angle)))),
         "max_abs_x_cm": float(100.0 * np.max(np.asarray(res.max_abs_x))),

@@ -8,8 +8,8 @@ subprocesses compile again (``tiny_trainer``'s chunk is ``run()``'s own program)
 Before JAX starts, this file points that cache at a fresh directory of this test run
 (``JAX_COMPILATION_CACHE_DIR``, inherited by subprocesses, removed at the end): every
 run starts from an empty cache. It also asks XLA for its cheap backend settings
-(``TEST_XLA_FLAGS``): MJX programs compile in about 60 % of the time, and the suite
-runs them only briefly. A ``JAX_COMPILATION_CACHE_DIR`` or one of those flags already
+(``TEST_XLA_FLAGS``): MJX programs compile in about a third of the time, and the
+suite runs them only briefly. A ``JAX_COMPILATION_CACHE_DIR`` or one of those flags already
 in the environment is kept.
 """
 
@@ -22,6 +22,10 @@ import tempfile
 TEST_XLA_FLAGS = (
     "--xla_backend_optimization_level=0",
     "--xla_llvm_disable_expensive_passes=true",
+    # XLA:CPU's older elemental emitters: the tiny chunk compiled in 5.1 s instead of
+    # 10.9 s with the two flags above. Not a default of train.py: they round differently,
+    # and a default run learned a different table with them (docs/physics.md).
+    "--xla_cpu_use_fusion_emitters=false",
 )
 _flags = os.environ.get("XLA_FLAGS", "")
 os.environ["XLA_FLAGS"] = " ".join(
@@ -40,10 +44,12 @@ from types import SimpleNamespace  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402
+from _pytest.mark.expression import Expression  # noqa: E402  (how -m is evaluated)
 from helpers import SMALL, tiny_config  # noqa: E402
 
 import mjxpend  # noqa: F401, E402  (XLA flags before JAX starts)
 from mjxpend import env as envlib  # noqa: E402
+from mjxpend.cores import usable_cores  # noqa: E402
 from mjxpend.env import EnvConfig  # noqa: E402
 
 
@@ -119,6 +125,29 @@ def copy_run(tiny_run: SimpleNamespace, tmp_path: Path):
         return dest
 
     return copy
+
+
+# Workers ``-n auto`` may start (addopts): each compiles the shared programs again, so
+# more workers than cores only duplicate work; 2 on 2 cores halved the fast suite.
+MAX_TEST_WORKERS = 4
+
+
+def _selects_slow_tests(config: pytest.Config) -> bool:
+    """Whether the run's ``-m`` expression lets a test marked ``slow`` through."""
+    expr = config.getoption("markexpr", "") or ""
+    return not expr.strip() or Expression.compile(expr).evaluate(lambda mark: mark == "slow")
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: one worker per core (at most ``MAX_TEST_WORKERS``) for the fast suite.
+
+    A run that selects slow tests stays in one process (0 workers): those tests start
+    several processes each, time them and send them signals, and sharing the cores with
+    a second test would make their timeouts flaky.
+    """
+    if _selects_slow_tests(config):
+        return 0
+    return min(usable_cores(), MAX_TEST_WORKERS)
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:

@@ -133,6 +133,7 @@ def test_eval_horizon_and_starts(tmp_path: Path) -> None:
     # The LQR holds such small starts: every episode lasts the horizon.
     assert result["success_rate"] == 1.0
     assert result["median_survival_s"] == pytest.approx(1.0)
+    assert result["paper_episode_success_rate"] is None  # a 200-step horizon holds no 500
 
 
 @pytest.mark.parametrize(

@@ -77,6 +77,21 @@ def test_summarize_a_fake_rollout() -> None:
     assert got["max_abs_angle_deg"] == pytest.approx(4.2, rel=1e-5)
     assert got["max_abs_x_cm"] == pytest.approx(3.0, rel=1e-5)
     assert got["physics_faults"] == 1
+    assert got["paper_episode_success_rate"] is None  # 20 steps: no 500-step episode in it
+
+
+def test_a_long_evaluation_reports_the_paper_episode_too() -> None:
+    """60 s episodes: success over the horizon, and over their first 500 steps."""
+    length = jnp.array([12_000, 499, 500, 6_000], jnp.int32)  # (E,) steps survived
+    flags = jnp.zeros(4, bool)
+    res = evaluate.Rollout(
+        length=length, terminated=length < 12_000, max_abs_angle=flags * 0.0,
+        mean_abs_angle=flags * 0.0, max_abs_x=flags * 0.0, physics_fault=flags,
+        trajectory=None, steps=12_000,
+    )  # fmt: skip
+    got = evaluate.summarize(res, control_dt=0.005)
+    assert got["success_rate"] == pytest.approx(0.25)
+    assert got["paper_episode_success_rate"] == pytest.approx(0.75)
 
 
 def test_run_sweep_and_eval_roll_out_through_one_episode(monkeypatch: pytest.MonkeyPatch) -> None:
