@@ -24,7 +24,8 @@ TEST_XLA_FLAGS = (
     "--xla_llvm_disable_expensive_passes=true",
     # XLA:CPU's older elemental emitters: the tiny chunk compiled in 5.1 s instead of
     # 10.9 s with the two flags above. Not a default of train.py: they round differently,
-    # and a default run learned a different table with them (docs/physics.md).
+    # and a default run learned a different table with them (docs/physics.md); the test
+    # of bit-identity across device counts runs without (helpers.train_codegen_env).
     "--xla_cpu_use_fusion_emitters=false",
 )
 _flags = os.environ.get("XLA_FLAGS", "")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +23,16 @@ MJX_TIMEOUT_S = 420
 # Every evaluation of the fast suite (eval.py in-process and in subprocesses): 4 episodes
 # of 1 s, so all of them share one compiled rollout (the LQR and Q-table policies too).
 EVAL_SHAPE = ["--episodes", "4", "--seconds", "1"]
+# The tests' elemental-emitter flag (conftest.TEST_XLA_FLAGS): not train.py's code
+# generation, and under it a sharded chunk's physics rounds apart from one device's.
+EMITTER_FLAG = "--xla_cpu_use_fusion_emitters"
+
+
+def train_codegen_env() -> dict[str, str]:
+    """``os.environ`` without ``EMITTER_FLAG``: a subprocess compiles as train.py does."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    kept = [f for f in flags if f.split("=")[0] != EMITTER_FLAG]
+    return {**os.environ, "XLA_FLAGS": " ".join(kept)}
 
 
 def tiny_config(ckpt_dir: Path, **kw) -> TrainConfig:

@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 import pytest
-from helpers import MJX_TIMEOUT_S, ROOT
+from helpers import MJX_TIMEOUT_S, ROOT, train_codegen_env
 
 FLAGS = ["--robot", "model1", "--chunk-iters", "25", "--total-steps", "8000"]
 
@@ -106,10 +106,15 @@ print("identical")
 
 @pytest.mark.slow  # three compiles in a 4-device process: minutes under load
 def test_sharded_trainer_is_bit_identical_to_one_device() -> None:
-    """The default every-core training (cores.py) learns exactly what one device learns."""
+    """The default every-core training (cores.py) learns exactly what one device learns.
+
+    Under train.py's code generation: with the tests' elemental emitters the sharded and
+    the one-device physics round differently (seen: every ``env_state.data`` field).
+    """
     out = subprocess.run(
         [sys.executable, "-c", SHARDED_VS_ONE],
         cwd=ROOT, capture_output=True, text=True, timeout=MJX_TIMEOUT_S * 3,
+        env=train_codegen_env(),
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().endswith("identical")
