@@ -45,8 +45,7 @@ from types import SimpleNamespace  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402
-from _pytest.mark.expression import Expression  # noqa: E402  (how -m is evaluated)
-from helpers import SMALL, tiny_config  # noqa: E402
+from helpers import SMALL, selects_slow, tiny_config  # noqa: E402
 
 import mjxpend  # noqa: F401, E402  (XLA flags before JAX starts)
 from mjxpend import env as envlib  # noqa: E402
@@ -133,12 +132,6 @@ def copy_run(tiny_run: SimpleNamespace, tmp_path: Path):
 MAX_TEST_WORKERS = 4
 
 
-def _selects_slow_tests(config: pytest.Config) -> bool:
-    """Whether the run's ``-m`` expression lets a test marked ``slow`` through."""
-    expr = config.getoption("markexpr", "") or ""
-    return not expr.strip() or Expression.compile(expr).evaluate(lambda mark: mark == "slow")
-
-
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     """``-n auto``: one worker per core (at most ``MAX_TEST_WORKERS``) for the fast suite.
 
@@ -146,7 +139,7 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     several processes each, time them and send them signals, and sharing the cores with
     a second test would make their timeouts flaky.
     """
-    if _selects_slow_tests(config):
+    if selects_slow(config.getoption("markexpr", "") or ""):
         return 0
     return min(usable_cores(), MAX_TEST_WORKERS)
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+from _pytest.mark.expression import Expression  # how pytest evaluates -m
 
 from mjxpend import evaluate
 from mjxpend.config import TrainConfig
@@ -26,6 +27,13 @@ EVAL_SHAPE = ["--episodes", "4", "--seconds", "1"]
 # The tests' elemental-emitter flag (conftest.TEST_XLA_FLAGS): not train.py's code
 # generation, and under it a sharded chunk's physics rounds apart from one device's.
 EMITTER_FLAG = "--xla_cpu_use_fusion_emitters"
+
+
+def selects_slow(markexpr: str) -> bool:
+    """Whether a ``-m`` expression lets a test marked ``slow`` (and no other mark) through."""
+    if not markexpr.strip():
+        return True
+    return Expression.compile(markexpr).evaluate(lambda mark: mark == "slow")
 
 
 def train_codegen_env() -> dict[str, str]:

@@ -12,6 +12,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+from helpers import selects_slow
 
 from mjxpend import _xla, evalcli, robot, traincli
 
@@ -131,3 +132,13 @@ def test_console_scripts(capsys: pytest.CaptureFixture[str]) -> None:
             module.main(["--help"])
         assert exc.value.code == 0
         assert flag in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "markexpr, slow",
+    [("not slow", False), ("slow", True), ("slow or not slow", True), ("", True),
+     ("not slow and not video", False)],
+)  # fmt: skip
+def test_only_a_run_without_slow_tests_gets_several_workers(markexpr: str, slow: bool) -> None:
+    """conftest's -n auto hook: a -m that lets slow tests through stays in one process."""
+    assert selects_slow(markexpr) is slow
