@@ -83,11 +83,10 @@ def test_summarize_a_fake_rollout() -> None:
 def test_a_long_evaluation_reports_the_paper_episode_too() -> None:
     """60 s episodes: success over the horizon, and over their first 500 steps."""
     length = jnp.array([12_000, 499, 500, 6_000], jnp.int32)  # (E,) steps survived
-    flags = jnp.zeros(4, bool)
+    zero = jnp.zeros(4)  # (E,) rad or m: not what this test reads
     res = evaluate.Rollout(
-        length=length, terminated=length < 12_000, max_abs_angle=flags * 0.0,
-        mean_abs_angle=flags * 0.0, max_abs_x=flags * 0.0, physics_fault=flags,
-        trajectory=None, steps=12_000,
+        length=length, terminated=length < 12_000, max_abs_angle=zero, mean_abs_angle=zero,
+        max_abs_x=zero, physics_fault=jnp.zeros(4, bool), trajectory=None, steps=12_000,
     )  # fmt: skip
     got = evaluate.summarize(res, control_dt=0.005)
     assert got["success_rate"] == pytest.approx(0.25)
