@@ -131,6 +131,16 @@ class TrainConfig:
         default=0,
     )
     select_episodes: int = _help("fresh episodes per selection evaluation", default=100)
+    select_seconds: float = _help(
+        "length of each selection episode [s] (0 = the paper's episode, --criterion-steps); "
+        "with --balance-seconds and 100 episodes it reuses the final test's program",
+        default=0.0,
+    )
+    select_start_steps: int = _help(
+        "selection scores tables only from this many env steps on (earlier ones still "
+        "explore); the last table is always scored",
+        default=0,
+    )
     solved_window: int = _help("episodes in the solved criterion's window", default=50)
     solved_return: float = _help("mean return over the window that counts as solved", default=400.0)
     criterion_steps: int = _help(
@@ -255,6 +265,12 @@ def validate(config: TrainConfig) -> TrainConfig:
             f"--average-chunks must be >= 0, got {config.average_chunks}",
         ),
         (config.select_episodes > 0, "--select-episodes must be positive"),
+        (
+            0.0 <= config.select_seconds <= MAX_BALANCE_SECONDS,
+            f"--select-seconds must be in [0, {MAX_BALANCE_SECONDS:.0f}], "
+            f"got {config.select_seconds}",
+        ),
+        (config.select_start_steps >= 0, "--select-start-steps must be >= 0"),
         (e.substeps > 0, f"--substeps must be positive, got {e.substeps}"),
         (e.delta_mm > 0, f"--delta-mm must be positive, got {e.delta_mm}"),
         (e.max_steps > 0, f"--max-steps must be positive, got {e.max_steps}"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import signal
 import sys
 import time
@@ -167,6 +168,18 @@ def make_greedy_eval(
     return jax.jit(greedy_lengths(config, params, episodes, horizon))
 
 
+def final_horizon(config: TrainConfig, control_dt: float) -> int:
+    """Steps of the final test's episodes: the longer of the paper's and the balance test's."""
+    return max(config.criterion_steps, round(config.balance_seconds / control_dt))
+
+
+def selection_steps(config: TrainConfig, control_dt: float) -> int:
+    """Steps of a selection episode: ``--select-seconds``, or the paper's episode."""
+    if config.select_seconds:
+        return round(config.select_seconds / control_dt)
+    return config.criterion_steps
+
+
 def greedy_success(config: TrainConfig, max_steps: int, q: jax.Array, evaluate: GreedyEval) -> dict:
     """Greedy policy on fresh episodes (never those of selection): success and length."""
     return greedy_summary(np.asarray(evaluate(q, eval_key(config.seed))), max_steps)
@@ -178,18 +191,20 @@ def final_evaluation(
     tables: list[jax.Array],
     episodes: int,
     mesh: Mesh | None = None,
+    evaluate: GreedyEval | None = None,
 ) -> list[dict[str, Any]]:
     """Each policy table on the same fresh training starts (never selection's); one compile.
 
-    One rollout as long as the longer of the paper's episode (``criterion_steps``) and
-    the balance test (``balance_seconds``) serves both: a greedy episode has no
-    randomness after its start, so surviving the first 500 steps of a longer one is
-    surviving a 500-step episode.
+    One rollout of ``final_horizon`` steps serves the paper's episode and the balance
+    test: a greedy episode has no randomness after its start, so surviving the first
+    500 steps of a longer one is surviving a 500-step episode. ``evaluate``, when given,
+    is that rollout already built (``make_greedy_eval`` of ``episodes`` and that horizon).
     """
     control_dt = float(params.control_dt)
     balance_steps = round(config.balance_seconds / control_dt)
-    horizon = max(config.criterion_steps, balance_steps)
-    evaluate = make_greedy_eval(config, params, episodes, horizon, mesh)
+    if evaluate is None:
+        horizon = final_horizon(config, control_dt)
+        evaluate = make_greedy_eval(config, params, episodes, horizon, mesh)
     results = []
     for q in tables:
         length = np.asarray(evaluate(q, eval_key(config.seed)))  # (E,) steps survived
@@ -223,7 +238,8 @@ def select_best(
     # A host copy, never a view: best_q must not share a buffer the chunk donates.
     table = np.array(ts.q if table is None else table)  # (K * S, 2)
     score = float(success_rate(np.asarray(evaluate(table, key)), max_steps))
-    if score >= float(ts.best_score):
+    # Compared as stored (float32): 0.97 in float64 is below float32(0.97), a lost tie.
+    if np.float32(score) >= np.asarray(ts.best_score, np.float32):
         ts = ts.replace(
             best_q=jax.device_put(table, ts.best_q.sharding),
             best_score=jax.device_put(np.float32(score), ts.best_score.sharding),
@@ -341,13 +357,17 @@ def train_chunks(
     chunk_fn: Callable[[TrainState, Any], tuple[TrainState, Any]],
     hyper: Any,
     select_eval: GreedyEval,
+    select_steps: int,
     mngr: ocp.CheckpointManager,
     out: Path,
     t_start: float,
     progress: bool,
     stop: StopFlag,
 ) -> tuple[TrainState, Progress]:
-    """Run the remaining chunks: select, log and checkpoint; stop on solved or a signal."""
+    """Run the remaining chunks: select, log and checkpoint; stop on solved or a signal.
+
+    ``select_eval`` scores a table on ``select_steps``-step episodes (``--select-every``).
+    """
     start_chunk = int(ts.iteration) // config.chunk_iters
     prog = Progress(start_chunk=start_chunk)
     total = config.num_chunks * config.chunk_iters * config.num_envs
@@ -364,6 +384,7 @@ def train_chunks(
     last_saved = int(ts.iteration)
     stop.check()  # a signal while compiling: stop before the first chunk, nothing saved
     stop.defer = True
+    scored_yet = False  # whether this process has run (so compiled) a selection
     try:
         for chunk in range(start_chunk, config.num_chunks):
             if config.stop_when_solved and bool(ts.solved):
@@ -380,16 +401,19 @@ def train_chunks(
             record = _chunk_record(ts, log, chunk, sps, time.perf_counter() - t_start)
             # The table a run ends with (budget spent or solved) is always a candidate.
             last = chunk == config.num_chunks - 1 or (config.stop_when_solved and bool(ts.solved))
-            if config.select_every and ((chunk + 1) % config.select_every == 0 or last):
-                if chunk == start_chunk:
+            due = bool(config.select_every) and (chunk + 1) % config.select_every == 0
+            due = due and int(ts.env_steps) >= config.select_start_steps
+            if config.select_every and (due or last):
+                if not scored_yet:
                     print("selection: compiling the greedy evaluation", file=sys.stderr, flush=True)
+                    scored_yet = True
                 t_select = time.perf_counter()
                 ts, record["selection_score"] = select_best(
                     ts,
                     select_eval,
                     config.seed,
                     chunk,
-                    config.criterion_steps,
+                    select_steps,
                     table=policy_table(config, ts),
                 )
                 prog.select_s += time.perf_counter() - t_select
@@ -511,9 +535,17 @@ def _run_locked(
     chunk_fn = programs.chunk.lower(ts, hyper).compile()
     compile_s = time.perf_counter() - t_compile
     params = programs.params
-    select_eval = make_greedy_eval(config, params, config.select_episodes, mesh=programs.mesh)
+    control_dt = float(params.control_dt)
+
+    @functools.cache
+    def greedy_eval(episodes: int, steps: int) -> GreedyEval:
+        # One program per shape: a 60 s selection of 100 episodes is the final test's.
+        return make_greedy_eval(config, params, episodes, steps, programs.mesh)
+
+    select_steps = selection_steps(config, control_dt)
+    select_eval = greedy_eval(config.select_episodes, select_steps)
     ts, prog = train_chunks(
-        config, ts, chunk_fn, hyper, select_eval, mngr, out, t_start, progress, stop
+        config, ts, chunk_fn, hyper, select_eval, select_steps, mngr, out, t_start, progress, stop
     )
     timings = {
         "wall_s": time.perf_counter() - t_start,
@@ -524,7 +556,8 @@ def _run_locked(
     summary["devices"] = programs.shards
     if final_eval and prog.interrupted is None:
         try:
-            summary.update(_final_scores(config, params, ts, final_eval, programs.mesh))
+            final = greedy_eval(final_eval, final_horizon(config, control_dt))
+            summary.update(_final_scores(config, params, ts, final_eval, programs.mesh, final))
         except StoppedBySignalError as err:  # the checkpoint is saved: skip only the evaluation
             summary["interrupted"] = signal.Signals(err.signum).name
             print(f"\n{err}: final evaluation skipped", file=sys.stderr, flush=True)
@@ -534,14 +567,19 @@ def _run_locked(
 
 
 def _final_scores(
-    config: TrainConfig, params: Any, ts: TrainState, episodes: int, mesh: Mesh | None
+    config: TrainConfig,
+    params: Any,
+    ts: TrainState,
+    episodes: int,
+    mesh: Mesh | None,
+    evaluate: GreedyEval,
 ) -> dict:
     """The run's policy (and, with selection, its last table) on the final fresh episodes."""
     t_eval = time.perf_counter()
     policy_q = ts.best_q if config.select_every else policy_table(config, ts)
     tables = [policy_q, ts.q] if config.select_every else [policy_q]
     tables = [np.asarray(q) for q in tables]  # (K * S, 2) each, gathered from every device
-    out, *last = final_evaluation(config, params, tables, episodes, mesh)
+    out, *last = final_evaluation(config, params, tables, episodes, mesh, evaluate)
     if last:
         (last_table,) = last
         out["greedy_success_rate_last_table"] = last_table["greedy_success_rate"]

@@ -35,6 +35,8 @@ from mjxpend.sweep import expand, parse_grid, plot, run_sweep
 
 # The balance the project aims for: 95 % of fresh 60 s episodes (docs/learning.md, "Balance").
 BALANCE_TARGET = 0.95
+# Long-horizon selection: lifted the worst measured seed to the target (docs/learning.md).
+SELECT_REMEDY = "--select-every 20 --select-seconds 60 --select-start-steps 2000000"
 EXIT_INTERRUPTED = 130
 EXIT_IOERR = 74
 
@@ -81,9 +83,12 @@ def print_summary(config: TrainConfig, summary: dict[str, Any]) -> None:
             f"{summary['balance_median_s']:.1f} s)"
         )
         if summary["balance_success_rate"] < BALANCE_TARGET:
+            remedy = "try another --seed"
+            if not config.select_every:
+                remedy += f", or select on a minute ({SELECT_REMEDY}; about twice the time)"
             print(
-                f"balance below {BALANCE_TARGET:.2f}: try another --seed (docs/learning.md, "
-                "Balance: a larger --total-steps or --tables did not lift the worst seeds)"
+                f"balance below {BALANCE_TARGET:.2f}: {remedy} (docs/learning.md, Balance: "
+                "a larger --total-steps or --tables did not lift the worst seeds)"
             )
     print(f"wrote {config.ckpt_dir}")
 

@@ -175,7 +175,7 @@ def test_chunk_average_is_the_policy(tiny_trainer: SimpleNamespace) -> None:
 
 @pytest.mark.parametrize("rate", [0.94, 0.95])
 def test_summary_hint_below_the_balance_target_names_the_measured_remedy(rate, capsys) -> None:
-    """Below the 0.95 balance target train.py points to another --seed, not more budget."""
+    """Below the 0.95 balance target train.py points to another --seed or 60 s selection."""
     summary = dict(
         robot="model2", seed=4, solved=True, solved_at_episode=4732, episodes=6784,
         env_steps=4_006_400, wall_s=100.0, compile_s=4.0, train_s=70.0, sps=57_000.0,
@@ -187,3 +187,10 @@ def test_summary_hint_below_the_balance_target_names_the_measured_remedy(rate, c
     assert f"balance: {rate:.2f} of 100 fresh 60 s episodes" in out
     hinted = "try another --seed" in out
     assert hinted == (rate < traincli.BALANCE_TARGET), out
+    assert (traincli.SELECT_REMEDY in out) == hinted, out
+    # A run that already selected is pointed to another seed only.
+    selecting = dict(summary, selection_score=0.9, selected_env_step=2_048_000)
+    selecting.update(greedy_success_rate_last_table=0.9)
+    traincli.print_summary(TrainConfig(select_every=20), selecting)
+    out = capsys.readouterr().out
+    assert ("try another --seed" in out) == hinted and traincli.SELECT_REMEDY not in out, out

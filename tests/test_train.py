@@ -11,7 +11,9 @@ import pytest
 from helpers import MJX_TIMEOUT_S, fake_rollout, run_script, tiny_config, tiny_flags
 
 from mjxpend import checkpoint, evaluate, traincli
+from mjxpend import run as run_module
 from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
+from mjxpend.env import make_params
 from mjxpend.evaluate import rollout
 from mjxpend.qlearning import greedy_policy
 from mjxpend.run import run, select_best
@@ -230,6 +232,21 @@ def test_selection_keeps_the_best_table() -> None:
     assert not np.array_equal(seen_keys[0], seen_keys[1])
 
 
+def test_selection_tie_goes_to_the_newer_table_at_any_score() -> None:
+    """A tie at a score float32 cannot hold exactly (0.97 of 100) still keeps the newer."""
+
+    def fake_eval(q: jax.Array, key: jax.Array) -> jax.Array:
+        return jnp.where(jnp.arange(100) < 97, 500, 10)  # (100,) lengths: 0.97
+
+    ts = _bare_state(jnp.full((3, 2), 1.0), env_steps=10)
+    ts, score = select_best(ts, fake_eval, seed=0, chunk=0, max_steps=500)
+    ts = ts.replace(q=jnp.full((3, 2), 2.0), env_steps=jnp.int32(20))
+    ts, again = select_best(ts, fake_eval, seed=0, chunk=1, max_steps=500)
+    assert score == again == pytest.approx(0.97)
+    assert int(ts.best_env_step) == 20
+    np.testing.assert_array_equal(ts.best_q, np.full((3, 2), 2.0))
+
+
 def _fake_episode(policy, params, key, steps, record=None, disturb=None) -> evaluate.Rollout:
     """An episode without MJX: it lasts ``steps`` if the policy moves forward at a random
     observation of ``key``, else half; so a table's score depends on the table."""
@@ -259,6 +276,44 @@ def test_run_selects_the_best_evaluated_table(tmp_path, monkeypatch) -> None:
     if best == len(scores) - 1:
         # Selection scores the run's policy table: the chunk average (--average-chunks).
         np.testing.assert_array_equal(flat["best_q"], flat["avg_q"])
+
+
+def test_selection_waits_for_its_start_and_plays_its_own_horizon(tmp_path, monkeypatch) -> None:
+    """--select-start-steps skips earlier chunks (the last is always scored);
+    --select-seconds sets the selection's horizon, and a selection shaped like the final
+    test (100 episodes of its horizon) builds one program for both."""
+    horizons: list[int] = []
+    built: list[tuple[int, int]] = []
+
+    def recording_episode(policy, params, key, steps, record=None, disturb=None):
+        horizons.append(steps)  # traced once per program
+        return _fake_episode(policy, params, key, steps, record, disturb)
+
+    def counting_eval(config, params, episodes, steps=None, mesh=None):
+        built.append((episodes, steps))
+        return real_make(config, params, episodes, steps, mesh)
+
+    real_make = run_module.make_greedy_eval
+    monkeypatch.setattr(evaluate, "episode", recording_episode)
+    monkeypatch.setattr(run_module, "make_greedy_eval", counting_eval)
+    per_chunk = 8 * 25  # env steps per chunk of tiny_config
+    config = tiny_config(
+        tmp_path,
+        select_every=2,
+        select_episodes=100,
+        select_seconds=2.5,  # 500 steps: the final test's horizon (the paper's episode here)
+        select_start_steps=2 * per_chunk + 1,
+        total_steps=5 * per_chunk,
+    )
+    summary = run(config)
+    records = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    scored = [r["env_steps"] for r in records if "selection_score" in r]
+    # Due at chunks 2 and 4 (every 2nd); chunk 2 is before the start; chunk 5 is the last.
+    assert scored == [4 * per_chunk, 5 * per_chunk]
+    steps = round(2.5 / float(make_params(config.env).control_dt))
+    assert steps == config.criterion_steps
+    assert set(horizons) == {steps} and built == [(100, steps)]
+    assert summary["greedy_episodes"] == 100 and "balance_success_rate" in summary
 
 
 def test_q_init_defaults_to_the_largest_return() -> None:
