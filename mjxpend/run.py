@@ -168,16 +168,32 @@ def make_greedy_eval(
     return jax.jit(greedy_lengths(config, params, episodes, horizon))
 
 
+def balance_steps(config: TrainConfig, control_dt: float) -> int:
+    """Steps of the final balance test (``--balance-seconds``); 0 skips it."""
+    return round(config.balance_seconds / control_dt)
+
+
 def final_horizon(config: TrainConfig, control_dt: float) -> int:
     """Steps of the final test's episodes: the longer of the paper's and the balance test's."""
-    return max(config.criterion_steps, round(config.balance_seconds / control_dt))
+    return max(config.criterion_steps, balance_steps(config, control_dt))
 
 
 def selection_steps(config: TrainConfig, control_dt: float) -> int:
-    """Steps of a selection episode: ``--select-seconds``, or the paper's episode."""
+    """Steps of a selection episode: ``--select-seconds`` (at least one), or the paper's."""
     if config.select_seconds:
-        return round(config.select_seconds / control_dt)
+        return max(1, round(config.select_seconds / control_dt))
     return config.criterion_steps
+
+
+def selection_due(config: TrainConfig, chunk: int, env_steps: int, last: bool) -> bool:
+    """Whether selection scores the table after ``chunk`` (the run's last: always).
+
+    Otherwise every ``--select-every`` chunks, from ``--select-start-steps`` env steps on.
+    """
+    if not config.select_every:
+        return False
+    periodic = (chunk + 1) % config.select_every == 0
+    return last or (periodic and env_steps >= config.select_start_steps)
 
 
 def greedy_success(config: TrainConfig, max_steps: int, q: jax.Array, evaluate: GreedyEval) -> dict:
@@ -201,7 +217,7 @@ def final_evaluation(
     is that rollout already built (``make_greedy_eval`` of ``episodes`` and that horizon).
     """
     control_dt = float(params.control_dt)
-    balance_steps = round(config.balance_seconds / control_dt)
+    balance = balance_steps(config, control_dt)
     if evaluate is None:
         horizon = final_horizon(config, control_dt)
         evaluate = make_greedy_eval(config, params, episodes, horizon, mesh)
@@ -209,11 +225,11 @@ def final_evaluation(
     for q in tables:
         length = np.asarray(evaluate(q, eval_key(config.seed)))  # (E,) steps survived
         out = greedy_summary(np.minimum(length, config.criterion_steps), config.criterion_steps)
-        if balance_steps:
+        if balance:
             out.update(
                 balance_seconds=config.balance_seconds,
-                balance_success_rate=float(success_rate(length, balance_steps)),
-                balance_median_s=float(np.median(np.minimum(length, balance_steps)) * control_dt),
+                balance_success_rate=float(success_rate(length, balance)),
+                balance_median_s=float(np.median(np.minimum(length, balance)) * control_dt),
             )
         results.append(out)
     return results
@@ -401,9 +417,7 @@ def train_chunks(
             record = _chunk_record(ts, log, chunk, sps, time.perf_counter() - t_start)
             # The table a run ends with (budget spent or solved) is always a candidate.
             last = chunk == config.num_chunks - 1 or (config.stop_when_solved and bool(ts.solved))
-            due = bool(config.select_every) and (chunk + 1) % config.select_every == 0
-            due = due and int(ts.env_steps) >= config.select_start_steps
-            if config.select_every and (due or last):
+            if selection_due(config, chunk, int(ts.env_steps), last):
                 if not scored_yet:
                     print("selection: compiling the greedy evaluation", file=sys.stderr, flush=True)
                     scored_yet = True
