@@ -632,7 +632,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=50,
         help="control steps per timed call, also the training chunk_iters (default %(default)s)",
     )
-    p.add_argument("--repeats", type=int, default=3, help="timed calls per figure (median)")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=10,
+        help="timed calls per figure (median; 3 let the ratios swing by 0.3 on this machine)",
+    )
     p.add_argument("--native-steps", type=int, default=10_000, help="control steps per native call")
     p.add_argument("--rollout-threads", type=int, default=2)
     p.add_argument(

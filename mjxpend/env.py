@@ -340,6 +340,37 @@ def reset(key: jax.Array, params: EnvParams) -> State:
     )
 
 
+# The mjx.Data fields mjx.step reads (MuJoCo's "input" fields). It recomputes every
+# other field (positions, inertias, contacts, constraint rows, forces) from these before
+# reading it, so a reset or a freeze chooses only these rather than copying every field
+# of every env each step: the same bits, a little less memory traffic
+# (benchmarks/README.md, "Same bits, less work").
+STEP_INPUTS = (
+    "time",
+    "qpos",
+    "qvel",
+    "act",
+    "history",
+    "qacc_warmstart",
+    "plugin_state",
+    "ctrl",
+    "qfrc_applied",
+    "xfrc_applied",
+    "eq_active",
+    "mocap_pos",
+    "mocap_quat",
+    "userdata",
+)
+
+
+def choose_inputs(pred: jax.Array, a: mjx.Data, b: mjx.Data) -> mjx.Data:
+    """``b`` with ``a``'s ``STEP_INPUTS`` where ``pred``: the next step continues from ``a``.
+
+    The derived fields stay ``b``'s until that step recomputes them from the inputs.
+    """
+    return b.replace(**{f: jnp.where(pred, getattr(a, f), getattr(b, f)) for f in STEP_INPUTS})
+
+
 def episode_end(
     obs: jax.Array, fault: jax.Array, t: jax.Array, params: EnvParams
 ) -> tuple[jax.Array, jax.Array]:
@@ -412,7 +443,7 @@ def step(state: State, action: jax.Array, params: EnvParams) -> State:
     if rand is not None:  # the fresh episode's draw; what the policy saw before it stays
         rand = jax.tree.map(pick, fresh.rand, rand).replace(final_obs=rand.final_obs)
     return nxt.replace(
-        data=jax.tree.map(pick, fresh.data, nxt.data),
+        data=choose_inputs(done, fresh.data, nxt.data),
         obs=pick(fresh.obs, nxt.obs),
         q_cmd=pick(fresh.q_cmd, nxt.q_cmd),
         b_cmd=pick(fresh.b_cmd, nxt.b_cmd),

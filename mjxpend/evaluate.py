@@ -76,7 +76,12 @@ def episode(
         moved = state if disturb is None else disturb(state)
         nxt = envlib.physics_step(moved, action, params)
         # Freeze a finished episode: its statistics and recorded states stop at its end.
-        nxt = jax.tree.map(lambda a, b: jnp.where(alive, a, b), nxt, state)
+        # Of the physics only the step inputs freeze: a derived field (a position, a
+        # contact) recorded after the end is that of a step from the frozen state.
+        frozen = jax.tree.map(
+            lambda a, b: jnp.where(alive, a, b), nxt.replace(data=None), state.replace(data=None)
+        )
+        nxt = frozen.replace(data=envlib.choose_inputs(~alive, state.data, nxt.data))
         abs_c = jnp.where(alive, jnp.abs(nxt.obs[2]), 0.0)
         abs_x = jnp.where(alive, jnp.abs(nxt.obs[0]), 0.0)
         carry = (

@@ -144,24 +144,40 @@ def td_update(
     the sample average's ``n / (visits + 1 + n)`` (the initial value counts as one
     sample), so rarely visited cells keep learning after ``alpha`` has decayed.
     """
+    if mode not in BATCH_UPDATES:
+        raise ValueError(f"unknown batch update mode {mode!r}; valid: {', '.join(BATCH_UPDATES)}")
     mask = jnp.ones_like(target, dtype=bool) if mask is None else mask
     delta = jnp.where(mask, target - q[state, action], 0.0)  # (B,)
     weight = mask.astype(q.dtype)  # (B,)
     delta_sum = jnp.zeros_like(q).at[state, action].add(delta)  # (S, A)
     count = jnp.zeros_like(q).at[state, action].add(weight)  # (S, A)
-    if reduce is not None:
+    if reduce is not None:  # other shards' transitions reach cells this batch never touched
         delta_sum, count = reduce(delta_sum), reduce(count)
-    if mode == "sequential":
-        rate = 1.0 - (1.0 - alpha) ** count  # (S, A), 0 where count == 0
-    elif mode == "mean":
-        rate = alpha
-    else:
-        raise ValueError(f"unknown batch update mode {mode!r}; valid: {', '.join(BATCH_UPDATES)}")
+        return _moved(q, delta_sum, count, alpha, mode, visits), count.astype(jnp.int32)
+    # Only the batch's cells move: the rate's power and the division run on B cells, not
+    # on all S * A (86 -> 21 us per step at 64 envs and 12,288 cells), with the same
+    # float operations per cell, so the same bits. Duplicates write the same value.
+    seen = None if visits is None else visits[state, action]  # (B,)
+    sums, counts = delta_sum[state, action], count[state, action]  # (B,) each
+    moved = _moved(q[state, action], sums, counts, alpha, mode, seen)  # (B,)
+    return q.at[state, action].set(moved), count.astype(jnp.int32)
+
+
+def _moved(
+    q: jax.Array,
+    delta_sum: jax.Array,
+    count: jax.Array,
+    alpha: jax.Array,
+    mode: str,
+    visits: jax.Array | None,
+) -> jax.Array:
+    """Q values moved by their cells' summed TD errors and sample counts (any shape)."""
+    # Sequential: n eq. 5 updates in a row (0 where count == 0); mean: one per batch.
+    rate = 1.0 - (1.0 - alpha) ** count if mode == "sequential" else alpha
     if visits is not None:
-        average = count / (visits.astype(q.dtype) + 1.0 + count)  # (S, A)
+        average = count / (visits.astype(q.dtype) + 1.0 + count)
         rate = jnp.maximum(rate, average)
-    q_new = q + rate * delta_sum / jnp.maximum(count, 1.0)
-    return q_new, count.astype(jnp.int32)
+    return q + rate * delta_sum / jnp.maximum(count, 1.0)
 
 
 def vote(rows: jax.Array) -> jax.Array:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -11,6 +13,7 @@ from helpers import MJX_TIMEOUT_S, SMALL
 
 from mjxpend import controller
 from mjxpend import env as envlib
+from mjxpend.env import mjx
 from mjxpend.robot import load_model, read_geometry
 
 pytestmark = pytest.mark.timeout(MJX_TIMEOUT_S)
@@ -165,6 +168,32 @@ def test_disable_jit_matches_jit(params1, step_jit, reset_jit) -> None:
         b = envlib.step(envlib.reset(key, params1), jnp.int32(1), params1)
     np.testing.assert_allclose(np.asarray(a.obs), np.asarray(b.obs), atol=1e-6)
     np.testing.assert_allclose(np.asarray(a.data.qpos), np.asarray(b.data.qpos), atol=1e-6)
+
+
+def test_step_reads_only_its_inputs(params1, step_jit, reset_jit) -> None:
+    """A state whose derived physics fields are zeroed steps exactly as the original.
+
+    That is what lets a reset (``step``) and a finished evaluation episode choose only
+    ``STEP_INPUTS``: stale positions, contacts and constraint rows never reach the
+    next episode.
+    """
+    assert set(envlib.STEP_INPUTS) <= {f.name for f in dataclasses.fields(mjx.Data)}
+    state = reset_jit(jax.random.key(3), params1)
+    for t in range(3):  # mid-episode: every derived field holds a real value
+        state = step_jit(state, jnp.int32(t % 2), params1)
+    blank = mjx.make_data(params1.model)
+    inputs = {f: getattr(state.data, f) for f in envlib.STEP_INPUTS}
+    derived_only = state.replace(data=blank.replace(**inputs))
+    assert float(jnp.abs(state.data.xpos).sum()) > 0.0  # the original has positions
+    assert float(jnp.abs(derived_only.data.xpos).sum()) == 0.0  # the copy has none
+    a, b = state, derived_only
+    for _ in range(3):
+        a, b = step_jit(a, jnp.int32(1), params1), step_jit(b, jnp.int32(1), params1)
+        for name in ("qpos", "qvel", "qacc_warmstart", "xpos"):
+            np.testing.assert_array_equal(
+                np.asarray(getattr(a.data, name)), np.asarray(getattr(b.data, name))
+            )
+        np.testing.assert_array_equal(np.asarray(a.obs), np.asarray(b.obs))
 
 
 def test_vmap_matches_python_loop(params1, step_jit, reset_jit, batch_step_jit) -> None:
