@@ -202,25 +202,17 @@ def greedy_success(config: TrainConfig, max_steps: int, q: jax.Array, evaluate: 
 
 
 def final_evaluation(
-    config: TrainConfig,
-    params: Any,
-    tables: list[jax.Array],
-    episodes: int,
-    mesh: Mesh | None = None,
-    evaluate: GreedyEval | None = None,
+    config: TrainConfig, params: Any, tables: list[jax.Array], evaluate: GreedyEval
 ) -> list[dict[str, Any]]:
     """Each policy table on the same fresh training starts (never selection's); one compile.
 
-    One rollout of ``final_horizon`` steps serves the paper's episode and the balance
-    test: a greedy episode has no randomness after its start, so surviving the first
-    500 steps of a longer one is surviving a 500-step episode. ``evaluate``, when given,
-    is that rollout already built (``make_greedy_eval`` of ``episodes`` and that horizon).
+    ``evaluate`` is one rollout of ``final_horizon`` steps (``make_greedy_eval``); it
+    serves the paper's episode and the balance test: a greedy episode has no randomness
+    after its start, so surviving the first 500 steps of a longer one is surviving a
+    500-step episode.
     """
     control_dt = float(params.control_dt)
     balance = balance_steps(config, control_dt)
-    if evaluate is None:
-        horizon = final_horizon(config, control_dt)
-        evaluate = make_greedy_eval(config, params, episodes, horizon, mesh)
     results = []
     for q in tables:
         length = np.asarray(evaluate(q, eval_key(config.seed)))  # (E,) steps survived
@@ -571,7 +563,7 @@ def _run_locked(
     if final_eval and prog.interrupted is None:
         try:
             final = greedy_eval(final_eval, final_horizon(config, control_dt))
-            summary.update(_final_scores(config, params, ts, final_eval, programs.mesh, final))
+            summary.update(_final_scores(config, params, ts, final))
         except StoppedBySignalError as err:  # the checkpoint is saved: skip only the evaluation
             summary["interrupted"] = signal.Signals(err.signum).name
             print(f"\n{err}: final evaluation skipped", file=sys.stderr, flush=True)
@@ -580,20 +572,13 @@ def _run_locked(
     return summary
 
 
-def _final_scores(
-    config: TrainConfig,
-    params: Any,
-    ts: TrainState,
-    episodes: int,
-    mesh: Mesh | None,
-    evaluate: GreedyEval,
-) -> dict:
+def _final_scores(config: TrainConfig, params: Any, ts: TrainState, evaluate: GreedyEval) -> dict:
     """The run's policy (and, with selection, its last table) on the final fresh episodes."""
     t_eval = time.perf_counter()
     policy_q = ts.best_q if config.select_every else policy_table(config, ts)
     tables = [policy_q, ts.q] if config.select_every else [policy_q]
     tables = [np.asarray(q) for q in tables]  # (K * S, 2) each, gathered from every device
-    out, *last = final_evaluation(config, params, tables, episodes, mesh, evaluate)
+    out, *last = final_evaluation(config, params, tables, evaluate)
     if last:
         (last_table,) = last
         out["greedy_success_rate_last_table"] = last_table["greedy_success_rate"]
