@@ -23,7 +23,7 @@ from mjxpend import env as envlib
 from mjxpend.checkpoint import TABLES, CheckpointError
 from mjxpend.cli import Parser, fail
 from mjxpend.config import PAPER_EPISODE_STEPS, ConfigError, TrainConfig
-from mjxpend.evaluate import Rollout, rollout_jit, summarize, typical_and_worst
+from mjxpend.evaluate import Rollout, horizon_steps, rollout_jit, summarize, typical_and_worst
 from mjxpend.lqr import lqr_gain
 from mjxpend.policy import CONTROLLERS, MixedPolicy, PolicyParams, mixed_policy, policy_params
 from mjxpend.robot import ROBOTS, RobotGeometry, load_model, read_geometry
@@ -203,7 +203,7 @@ def eval_env(config: TrainConfig, ns: Any) -> envlib.EnvConfig:
         steps = config.criterion_steps
     else:
         control_dt = load_model(env.robot).opt.timestep * env.substeps
-        steps = max(1, round(ns.seconds / control_dt))
+        steps = horizon_steps(ns.seconds, control_dt)
     starts = {
         name: getattr(ns, name)
         for name in ("init_angle_deg", "init_rate_deg")

@@ -116,6 +116,11 @@ def episode(
     )
 
 
+def horizon_steps(seconds: float, control_dt: float) -> int:
+    """Control steps of an episode ``seconds`` long (the nearest count, at least one)."""
+    return max(1, round(seconds / control_dt))
+
+
 def observation(state: envlib.State) -> jax.Array:
     """The observation (4,) of a state: what ``rollout(..., trajectory=True)`` keeps."""
     return state.obs

@@ -28,6 +28,7 @@ from mjxpend.evaluate import (
     greedy_lengths,
     greedy_lengths_sharded,
     greedy_summary,
+    horizon_steps,
     success_rate,
 )
 from mjxpend.trainer import Hyper, TrainState, hyper_from_config, make_train, policy_table
@@ -170,7 +171,7 @@ def make_greedy_eval(
 
 def balance_steps(config: TrainConfig, control_dt: float) -> int:
     """Steps of the final balance test (``--balance-seconds``); 0 skips it."""
-    return round(config.balance_seconds / control_dt)
+    return horizon_steps(config.balance_seconds, control_dt) if config.balance_seconds else 0
 
 
 def final_horizon(config: TrainConfig, control_dt: float) -> int:
@@ -181,7 +182,7 @@ def final_horizon(config: TrainConfig, control_dt: float) -> int:
 def selection_steps(config: TrainConfig, control_dt: float) -> int:
     """Steps of a selection episode: ``--select-seconds`` (at least one), or the paper's."""
     if config.select_seconds:
-        return max(1, round(config.select_seconds / control_dt))
+        return horizon_steps(config.select_seconds, control_dt)
     return config.criterion_steps
 
 
