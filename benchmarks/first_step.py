@@ -24,6 +24,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-envs", type=int, default=256)
     parser.add_argument("--chunk-iters", type=int, default=50)
     parser.add_argument("--cache-dir", default=None)
+    parser.add_argument(
+        "--devices", type=int, default=0, help="train.py's --devices (0: every core)"
+    )
     args = parser.parse_args(argv)
 
     import common  # applies the project's XLA flags before JAX starts)
@@ -37,7 +40,10 @@ def main(argv: list[str] | None = None) -> int:
 
     t_import = time.perf_counter()
     config = TrainConfig(
-        env=EnvConfig(robot=args.robot), num_envs=args.num_envs, chunk_iters=args.chunk_iters
+        env=EnvConfig(robot=args.robot),
+        num_envs=args.num_envs,
+        chunk_iters=args.chunk_iters,
+        devices=args.devices,
     )
     # The program train.py runs: on every core (mjxpend.cores), or on one.
     cores.request_host_devices(config)

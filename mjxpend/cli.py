@@ -76,7 +76,8 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, skip: frozenset[str]
             kw["action"] = argparse.BooleanOptionalAction
         elif typing.get_origin(hint) is tuple:
             kw["type"] = _parse_tuple(typing.get_args(hint)[0], field.name)
-            kw["metavar"] = "A,B,C,D"
+            # As many names as the default has values: LO,HI for a range, A,B,C,D for (x,v,c,w).
+            kw["metavar"] = "LO,HI" if len(default) == 2 else ",".join("ABCDEFGH"[: len(default)])
         elif typing.get_origin(hint) in (typing.Union, __import__("types").UnionType):
             kw["type"] = _optional_float
         else:

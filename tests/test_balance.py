@@ -106,6 +106,13 @@ def test_unknown_preset_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> 
     assert "invalid choice: 'fast'" in capsys.readouterr().err
 
 
+def test_tuple_flags_name_as_many_values_as_they_take() -> None:
+    """--help shows LO,HI for a range flag and A,B,C,D for an (x, v, c, w) flag."""
+    shown = {a.dest: a.metavar for a in cli.build_parser("train.py", "test")._actions if a.metavar}
+    assert shown["rand_friction"] == "LO,HI"
+    assert shown["rand_noise"] == shown["bins"] == "A,B,C,D"
+
+
 def test_typical_and_worst() -> None:
     """The lower-median episode and the shortest one, by index."""
     assert typical_and_worst(np.array([50, 10, 30, 40])) == (2, 1)
