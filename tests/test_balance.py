@@ -108,9 +108,9 @@ def test_unknown_preset_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> 
 
 def test_tuple_flags_name_as_many_values_as_they_take() -> None:
     """--help shows LO,HI for a range flag and A,B,C,D for an (x, v, c, w) flag."""
-    shown = {a.dest: a.metavar for a in cli.build_parser("train.py", "test")._actions if a.metavar}
-    assert shown["rand_friction"] == "LO,HI"
-    assert shown["rand_noise"] == shown["bins"] == "A,B,C,D"
+    text = cli.build_parser("train.py", "test").format_usage()
+    assert "[--rand-friction LO,HI]" in text and "[--rand-pole-mass LO,HI]" in text
+    assert "[--rand-noise A,B,C,D]" in text and "[--bins A,B,C,D]" in text
 
 
 def test_typical_and_worst() -> None:
