@@ -19,6 +19,7 @@ import numpy as np
 
 from mjxpend.cli import build_parser, config_from_args, fail
 from mjxpend.config import ConfigError, config_to_dict, validate
+from mjxpend.evaluate import horizon_steps
 from mjxpend.robot import load_model
 
 
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     steps = None
     if seconds is not None:
         control_dt = load_model(config.robot).opt.timestep * config.env.substeps  # s
-        steps = round(seconds / control_dt)
+        steps = horizon_steps(seconds, control_dt)
     records = common.probe(config, every, episodes, steps=steps)
     rates = [r["greedy_success_rate"] for r in records]
     print(f"final greedy {rates[-1]:.2f}, best {max(rates):.2f}, mean {np.mean(rates):.2f}")

@@ -32,6 +32,7 @@ from mjxpend import checkpoint, perturb, plots
 from mjxpend import env as envlib
 from mjxpend.cli import fail
 from mjxpend.config import TrainConfig
+from mjxpend.evaluate import horizon_steps
 from mjxpend.lqr import lqr_gain
 from mjxpend.policy import mixed_policy, policy_params
 from mjxpend.robot import ROBOTS, load_model, read_geometry
@@ -175,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         fail("the two Q-tables have different bins or ranges; one compiled study needs one")
     cfg = next(iter(tables.values()))["config"] if tables else base
     model = load_model(ns.robot)
-    steps = max(1, round(ns.seconds / (model.opt.timestep * cfg.env.substeps)))
+    steps = horizon_steps(ns.seconds, model.opt.timestep * cfg.env.substeps)
     env = dataclasses.replace(cfg.env, max_steps=steps, randomize=False)
     cfg = dataclasses.replace(cfg, env=env)
     params = envlib.make_params(env)
