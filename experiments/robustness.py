@@ -6,11 +6,15 @@ mass, friction, servo gain, joint speed cap, sensor noise, sensor bias, actuatio
 and each of its values, every controller plays the same ``--episodes`` fresh starts
 (tilt U(±1°), rate U(±2 °/s), the training runs' own start range) through the one
 rollout of ``mjxpend.evaluate``. Writes ``OUT/robustness.json`` (the robot's entry is
-added to or replaces the one there) and ``OUT/robustness_ROBOT.png``.
+added to or replaces the one there) and ``OUT/robustness_ROBOT.png``. ``--controllers
+lqr_cells`` adds the nominal LQR written into the table layout (its action at every
+cell's centre): what a table of those cells can hold with no learning.
 
 python experiments/robustness.py --robot model2 --nominal runs/nominal_model2 \\
     --randomized runs/rand_model2 --episodes 32 --seconds 60 --out docs/robustness
 python experiments/robustness.py --robot model2 --controllers lqr --episodes 8 --out /tmp/probe
+python experiments/robustness.py --robot model2 --controllers lqr_cells,lqr --episodes 16 \\
+    --out docs/robustness/lqr_cells
 """
 
 from __future__ import annotations
@@ -34,10 +38,13 @@ from mjxpend.cli import fail
 from mjxpend.config import TrainConfig
 from mjxpend.evaluate import horizon_steps
 from mjxpend.lqr import lqr_gain
-from mjxpend.policy import mixed_policy, policy_params
+from mjxpend.policy import lqr_cell_table, mixed_policy, policy_params
 from mjxpend.robot import ROBOTS, load_model, read_geometry
 
 CONTROLLERS: tuple[str, ...] = ("qlearning_nominal", "qlearning_randomized", "lqr", "lqr_informed")
+# Not in the default study: the nominal LQR written into the table layout (cell centres),
+# the best a table of those cells holds without learning (docs/robustness.md).
+EXTRA_CONTROLLERS: tuple[str, ...] = ("lqr_cells",)
 # The wide grid ``--probe`` runs (nominal LQR only) to find where the LQR falls below 0.5;
 # ``perturb.MODEL_GRIDS`` is cut from it.
 PROBE_GRID: dict[str, tuple[float, ...]] = {
@@ -101,7 +108,7 @@ def markdown(data: dict[str, Any]) -> str:
     """Both robots side by side: one row per factor value, the four success rates each."""
     robots = [r for r in ROBOTS if r in data]
     short = {"qlearning_nominal": "Q nom", "qlearning_randomized": "Q rand", "lqr": "LQR",
-             "lqr_informed": "LQR true"}  # fmt: skip
+             "lqr_informed": "LQR true", "lqr_cells": "LQR cells"}  # fmt: skip
     head = "| factor | value | " + " | ".join(
         f"{r}: {short[c]}" for r in robots for c in data[r]["controllers"]
     )
@@ -157,9 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     if ns.robot is None:
         fail("--robot is required")
     names = [c for c in ns.controllers.split(",") if c]
-    unknown = sorted(set(names) - set(CONTROLLERS))
+    valid = CONTROLLERS + EXTRA_CONTROLLERS
+    unknown = sorted(set(names) - set(valid))
     if unknown:
-        fail(f"unknown controllers {unknown}; valid: {', '.join(CONTROLLERS)}")
+        fail(f"unknown controllers {unknown}; valid: {', '.join(valid)}")
     if "lqr_informed" in names and "lqr" not in names:
         fail("lqr_informed needs lqr (it reuses the nominal LQR's episodes where they agree)")
     tables: dict[str, Any] = {}
@@ -188,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
             controllers[name] = policy_params(cfg, tables[name]["q"], gain, "qlearning")
         elif name == "lqr":
             controllers[name] = policy_params(cfg, None, gain, "lqr")
+        elif name == "lqr_cells":
+            controllers[name] = policy_params(cfg, lqr_cell_table(cfg, gain), gain, "qlearning")
         else:
             controllers[name] = "lqr_informed"
     table = perturb.model_factors(ns.robot)

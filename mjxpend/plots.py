@@ -239,8 +239,9 @@ def robustness(
         "qlearning_nominal": ("Q-table, nominal training", Q_COLOR, "o"),
         "qlearning_randomized": ("Q-table, --randomize", RAND_COLOR, "D"),
         "lqr_informed": ("LQR re-designed (true params)", LQR_COLOR, "^"),
+        "lqr_cells": ("LQR read at cell centres (a table)", LQR_COLOR, "v"),
     }
-    dashed = {"lqr_informed"}
+    dashed = {"lqr_informed", "lqr_cells"}
     for ax, factor in zip(axes.flat, table, strict=False):
         for name, per_factor in results.items():
             label, color, marker = styles.get(name, (name, "0.3", "^"))

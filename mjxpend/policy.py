@@ -16,7 +16,7 @@ from flax import struct
 
 from mjxpend.config import TrainConfig
 from mjxpend.lqr import lqr_action
-from mjxpend.qlearning import greedy_policy
+from mjxpend.qlearning import cell_centres, greedy_policy
 
 CONTROLLERS: tuple[str, ...] = ("qlearning", "lqr")
 
@@ -62,3 +62,15 @@ def policy_params(
     else:
         table = jnp.zeros((config.table_rows, 2), jnp.float32)
     return PolicyParams(q=table, gain=gain, use_lqr=jnp.array(controller == "lqr"))
+
+
+def lqr_cell_table(config: TrainConfig, gain: jax.Array) -> np.ndarray:
+    """(K * S, 2) tables that act as the LQR-sign policy does at each cell's centre.
+
+    The LQR written into ``config``'s layout: what a table of these cells can hold at
+    best, with no learning (the value 1 marks the chosen action; the K tables agree).
+    """
+    centres = jnp.asarray(cell_centres(tuple(config.bins), tuple(config.obs_range)))  # (S, 4)
+    action = np.asarray(jax.vmap(lambda o: lqr_action(o, gain))(centres.astype(jnp.float32)))
+    one = np.eye(2, dtype=np.float32)[action]  # (S, 2) one-hot
+    return np.tile(one, (config.tables, 1))  # (K * S, 2)

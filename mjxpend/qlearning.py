@@ -11,6 +11,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mjxpend.choices import BATCH_UPDATES, TD_OPERATORS
 
@@ -27,6 +28,13 @@ def discretize(obs: jax.Array, bins: tuple[int, ...], ranges: jax.Array) -> jax.
     frac = jnp.where(jnp.isfinite(frac), frac, 0.0)
     cell = jnp.clip(jnp.floor(frac * n), 0, n - 1).astype(jnp.int32)  # (D,)
     return jnp.ravel_multi_index(tuple(cell), bins, mode="clip").astype(jnp.int32)
+
+
+def cell_centres(bins: tuple[int, ...], ranges: tuple[float, ...]) -> np.ndarray:
+    """(S, D) the centre of every cell, in ``discretize``'s flat order (row-major)."""
+    axes = [-r + (np.arange(n) + 0.5) * 2 * r / n for n, r in zip(bins, ranges, strict=True)]
+    grid = np.meshgrid(*axes, indexing="ij")  # D arrays of shape bins
+    return np.stack(grid, axis=-1).reshape(-1, len(bins))  # (S, D) SI units
 
 
 def select_action(key: jax.Array, q_row: jax.Array, epsilon: jax.Array) -> jax.Array:

@@ -22,7 +22,9 @@ from mjxpend.config import (
     preset_config,
 )
 from mjxpend.evaluate import typical_and_worst
-from mjxpend.qlearning import greedy_policy, vote
+from mjxpend.lqr import lqr_action
+from mjxpend.policy import lqr_cell_table
+from mjxpend.qlearning import cell_centres, discretize, greedy_policy, vote
 from mjxpend.trainer import criterion_return
 
 
@@ -62,6 +64,25 @@ def test_greedy_policy_votes_over_stacked_tables() -> None:
     assert int(greedy_policy(q, bins, ranges)(jnp.zeros(4))) == 1
     q = jnp.concatenate([zero, zero, one])
     assert int(greedy_policy(q, bins, ranges)(jnp.zeros(4))) == 0
+
+
+def test_lqr_cell_table_acts_as_the_lqr_at_the_cell_centre() -> None:
+    """Every observation gets the LQR-sign action of its cell's centre, from each of K tables."""
+    config = TrainConfig(bins=(2, 3, 4, 4), obs_range=(0.04, 0.1, 0.02, 0.2), tables=3)
+    gain = jnp.asarray([-3.0, -8.0, -40.0, -5.0])
+    q = lqr_cell_table(config, gain)  # (K * S, 2)
+    assert q.shape == (config.table_rows, 2)
+    ranges = jnp.asarray(config.obs_range)
+    policy = greedy_policy(jnp.asarray(q), config.bins, ranges)
+    centres = cell_centres(config.bins, config.obs_range)  # (S, 4)
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.uniform(-1.5, 1.5, (200, 4)) * np.asarray(config.obs_range), jnp.float32)
+    cell = jax.vmap(lambda o: discretize(o, config.bins, ranges))(obs)  # (200,)
+    centre = jnp.asarray(centres, jnp.float32)[cell]  # (200, 4)
+    expect = jax.vmap(lambda o: lqr_action(o, gain))(centre)  # (200,)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(policy)(obs)), np.asarray(expect))
+    # Both actions occur: the table is the LQR's switching surface, not a constant.
+    assert 0 < q[: config.n_states, 1].mean() < 1
 
 
 def test_each_env_learns_into_its_own_table(tiny_trainer: SimpleNamespace) -> None:

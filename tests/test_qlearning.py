@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 
 from mjxpend.config import TrainConfig
-from mjxpend.qlearning import discretize, nstep_targets, select_action, td_targets, td_update
+from mjxpend.qlearning import (
+    cell_centres,
+    discretize,
+    nstep_targets,
+    select_action,
+    td_targets,
+    td_update,
+)
 from mjxpend.trainer import History, batch_targets, hyper_from_config, schedules, update_recent
 
 BINS = (2, 3, 4, 5)
@@ -34,6 +41,17 @@ def test_discretize_edges_and_clipping() -> None:
     idx = discretize(jnp.array([-1e-4, 0.0, 0.0, 0.0]), BINS, RANGES)
     assert np.unravel_index(int(idx), BINS)[0] == 0
     assert int(discretize(jnp.array([jnp.nan, 0.0, 0.0, 0.0]), BINS, RANGES)) >= 0
+
+
+def test_cell_centres_are_the_middle_of_discretize_cells() -> None:
+    """Centre i lies in cell i, half a cell from either edge of it."""
+    centres = cell_centres(BINS, tuple(float(r) for r in RANGES))  # (S, 4)
+    assert centres.shape == (int(np.prod(BINS)), 4)
+    cells = jax.vmap(lambda o: discretize(o, BINS, RANGES))(jnp.asarray(centres, jnp.float32))
+    np.testing.assert_array_equal(np.asarray(cells), np.arange(len(centres)))
+    width = 2 * np.asarray(RANGES) / np.asarray(BINS)  # (4,) cell size
+    np.testing.assert_allclose(centres[0], -np.asarray(RANGES) + width / 2, rtol=1e-6)
+    np.testing.assert_allclose(centres[-1], np.asarray(RANGES) - width / 2, rtol=1e-6)
 
 
 def test_epsilon_greedy_statistics() -> None:
