@@ -27,8 +27,9 @@ import numpy as np
 from mujoco import mjx
 from native_peer import PeerConsts, body_targets_np, observe_np
 
+from mjxpend.choices import ROBOTS
 from mjxpend.env import EnvConfig
-from mjxpend.robot import ROBOTS, load_model
+from mjxpend.robot import load_model
 
 REF_ITERATIONS = 100
 REF_LS_ITERATIONS = 50  # MuJoCo's default

@@ -42,9 +42,10 @@ from native_peer import PHYSICS, NativePeer, NativeTrainer, PeerConsts, torso_pi
 
 from mjxpend import cores
 from mjxpend import env as envlib
+from mjxpend.choices import ROBOTS
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig, EnvParams
-from mjxpend.robot import ROBOTS, load_model
+from mjxpend.robot import load_model
 from mjxpend.run import make_programs
 
 HERE = Path(__file__).resolve().parent

@@ -34,12 +34,13 @@ import numpy as np
 
 from mjxpend import checkpoint, perturb, plots
 from mjxpend import env as envlib
+from mjxpend.choices import ROBOTS
 from mjxpend.cli import fail
 from mjxpend.config import TrainConfig
 from mjxpend.evaluate import horizon_steps
 from mjxpend.lqr import lqr_gain
 from mjxpend.policy import lqr_cell_table, mixed_policy, policy_params
-from mjxpend.robot import ROBOTS, load_model, read_geometry
+from mjxpend.robot import load_model, read_geometry
 
 CONTROLLERS: tuple[str, ...] = ("qlearning_nominal", "qlearning_randomized", "lqr", "lqr_informed")
 # Not in the default study: the nominal LQR written into the table layout (cell centres),

@@ -13,13 +13,13 @@ from typing import Any
 from mjxpend import _xla  # noqa: F401  (sets XLA flags before JAX starts)
 
 _EXPORTS: dict[str, str] = {
-    "ROBOTS": "mjxpend.robot",
-    "EnvConfig": "mjxpend.env",
+    "ROBOTS": "mjxpend.choices",
+    "EnvConfig": "mjxpend.task",
     "EnvParams": "mjxpend.env",
     "State": "mjxpend.env",
     "TrainConfig": "mjxpend.config",
     "TrainState": "mjxpend.trainer",
-    "UnknownRobotError": "mjxpend.robot",
+    "UnknownRobotError": "mjxpend.choices",
     "load_model": "mjxpend.robot",
     "make_params": "mjxpend.env",
     "make_train": "mjxpend.trainer",

@@ -27,7 +27,6 @@ from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to
 SUBDIR = "checkpoints"
 LOCK_NAME = ".lock"
 # Which Q-table of a checkpoint to use: the run's policy, the chunk average, the last.
-TABLES: tuple[str, ...] = ("selected", "average", "last")
 log = logging.getLogger(__name__)
 
 
@@ -319,7 +318,7 @@ def check_arrays(config: TrainConfig, flat: dict[str, np.ndarray], step: int) ->
 def choose_table(
     config: TrainConfig, flat: dict[str, np.ndarray], which: str
 ) -> tuple[np.ndarray, str]:
-    """(table (K * S, 2), description) of a checkpoint: ``which`` of ``TABLES``.
+    """(table (K * S, 2), description) of a checkpoint: ``which`` of ``choices.TABLES``.
 
     ``selected`` is the run's policy: the table selection kept when selection ran, else
     the chunk average when the run averaged, else the last table.

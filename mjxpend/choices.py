@@ -1,7 +1,8 @@
-"""Names of the algorithm variants a config can choose.
+"""Names a config can choose: the robots and the algorithm variants.
 
-``config`` validates against these and the modules that implement the variants check
-against them too; both import this leaf module, so neither imports the other.
+``config`` validates against these and the modules that implement them check against
+them too; both import this leaf module (no JAX, no MuJoCo), so neither imports the
+other and a command line can reject a bad name before JAX loads.
 """
 
 from __future__ import annotations
@@ -9,3 +10,17 @@ from __future__ import annotations
 SCHEDULES: tuple[str, ...] = ("linear", "exponential", "cosine")
 BATCH_UPDATES: tuple[str, ...] = ("sequential", "mean")
 TD_OPERATORS: tuple[str, ...] = ("max", "consistent", "advantage")
+# What eval.py plays: the greedy Q-table or the LQR baseline; and which table of a checkpoint.
+CONTROLLERS: tuple[str, ...] = ("qlearning", "lqr")
+TABLES: tuple[str, ...] = ("selected", "average", "last")
+ROBOTS: tuple[str, ...] = ("model1", "model2")  # each has mjxpend/assets/ROBOT.xml
+
+
+class UnknownRobotError(ValueError):
+    """Raised for a robot name that has no MJCF in ``mjxpend/assets/``."""
+
+
+def check_robot(robot: str) -> None:
+    """Raise UnknownRobotError, listing the valid names, unless ``robot`` is one."""
+    if robot not in ROBOTS:
+        raise UnknownRobotError(f"unknown robot {robot!r}; valid robots: {', '.join(ROBOTS)}")

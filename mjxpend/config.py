@@ -11,10 +11,8 @@ import math
 import typing
 from typing import Any
 
-from mjxpend.choices import BATCH_UPDATES, SCHEDULES, TD_OPERATORS
-from mjxpend.env import EnvConfig
-from mjxpend.randomize import check_spec
-from mjxpend.robot import ROBOTS
+from mjxpend.choices import BATCH_UPDATES, ROBOTS, SCHEDULES, TD_OPERATORS
+from mjxpend.task import EnvConfig, check_spec
 
 # Paper section 4 (Table 2 and 4.2): minimum exploration and learning rates per robot.
 PAPER_EPS_MIN: dict[str, float] = {"model1": 0.1, "model2": 0.01}

@@ -28,7 +28,6 @@ statistic use. Without it ``State.rand`` is None and nothing of it is traced.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io
 
 import jax
@@ -43,107 +42,9 @@ with contextlib.redirect_stdout(io.StringIO()):
 
 from mjxpend import controller, randomize
 from mjxpend.controller import ControllerParams
-from mjxpend.randomize import Randomized, Ranges, RangeSpec
-from mjxpend.robot import ROBOTS, RobotGeometry, UnknownRobotError, load_model, read_geometry
-
-
-@dataclasses.dataclass(frozen=True)
-class EnvConfig:
-    """Task definition: robot, control period, action size, start distribution, limits."""
-
-    robot: str = dataclasses.field(default="model2", metadata={"help": "model1 or model2"})
-    substeps: int = dataclasses.field(
-        default=1, metadata={"help": "5 ms physics steps per control step (docs/learning.md)"}
-    )
-    delta_mm: float = dataclasses.field(
-        default=0.5, metadata={"help": "body increment per control step [mm]"}
-    )
-    init_angle_deg: float = dataclasses.field(
-        default=1.0, metadata={"help": "start pole tilt drawn from U(-a, a) [deg]"}
-    )
-    init_rate_deg: float = dataclasses.field(
-        default=2.0, metadata={"help": "start pole rate drawn from U(-r, r) [deg/s]"}
-    )
-    angle_limit_deg: float = dataclasses.field(
-        default=4.1, metadata={"help": "episode ends at |c| >= this [deg]"}
-    )
-    x_limit_cm: float = dataclasses.field(
-        default=4.2, metadata={"help": "episode ends at |x| >= this [cm]"}
-    )
-    max_steps: int = dataclasses.field(
-        default=12_000,
-        metadata={
-            "help": "training episodes are truncated after this many control steps "
-            "(12,000 = 60 s at 5 ms; the paper's episode is 500)"
-        },
-    )
-    settle_s: float = dataclasses.field(
-        default=1.5, metadata={"help": "native settling before the start pose is taken [s]"}
-    )
-    randomize: bool = dataclasses.field(
-        default=False,
-        metadata={
-            "help": "draw the physics, sensing and actuation delay per episode and per env "
-            "from the --rand-* ranges (docs/robustness.md)"
-        },
-    )
-    rand_pole_mass: tuple[float, ...] = dataclasses.field(
-        default=(0.5, 2.0), metadata={"help": "--randomize: pole mass factor range LO,HI"}
-    )
-    rand_pole_length: tuple[float, ...] = dataclasses.field(
-        default=(0.8, 1.25), metadata={"help": "--randomize: pole length factor range LO,HI"}
-    )
-    rand_torso_mass: tuple[float, ...] = dataclasses.field(
-        default=(0.75, 1.25), metadata={"help": "--randomize: torso mass factor range LO,HI"}
-    )
-    rand_friction: tuple[float, ...] = dataclasses.field(
-        default=(0.2, 1.5),
-        metadata={"help": "--randomize: ground friction factor range LO,HI (every geom)"},
-    )
-    rand_gain: tuple[float, ...] = dataclasses.field(
-        default=(0.6, 1.5), metadata={"help": "--randomize: servo kp/kv factor range LO,HI"}
-    )
-    rand_joint_speed: tuple[float, ...] = dataclasses.field(
-        default=(0.7, 1.3), metadata={"help": "--randomize: joint speed cap factor range LO,HI"}
-    )
-    rand_noise: tuple[float, ...] = dataclasses.field(
-        default=(0.0005, 0.005, 0.001, 0.01),
-        metadata={
-            "help": "--randomize: largest sensor noise std on x,v,c,w (m, m/s, rad, rad/s); "
-            "each episode draws U(0, max)"
-        },
-    )
-    rand_bias: tuple[float, ...] = dataclasses.field(
-        default=(0.001, 0.005, 0.001, 0.005),
-        metadata={
-            "help": "--randomize: largest sensor bias on x,v,c,w (m, m/s, rad, rad/s); "
-            "each episode draws U(-b, b)"
-        },
-    )
-    rand_max_delay: int = dataclasses.field(
-        default=2,
-        metadata={"help": "--randomize: actuation delay drawn from 0..N control steps"},
-    )
-
-    def __post_init__(self) -> None:
-        if self.robot not in ROBOTS:
-            raise UnknownRobotError(
-                f"unknown robot {self.robot!r}; valid robots: {', '.join(ROBOTS)}"
-            )
-
-    def range_spec(self) -> RangeSpec:
-        """The --rand-* ranges as one host spec."""
-        return RangeSpec(
-            pole_mass=tuple(self.rand_pole_mass),
-            pole_length=tuple(self.rand_pole_length),
-            torso_mass=tuple(self.rand_torso_mass),
-            friction=tuple(self.rand_friction),
-            gain=tuple(self.rand_gain),
-            joint_speed=tuple(self.rand_joint_speed),
-            noise=tuple(self.rand_noise),
-            bias=tuple(self.rand_bias),
-            max_delay=self.rand_max_delay,
-        )
+from mjxpend.randomize import Randomized, Ranges
+from mjxpend.robot import RobotGeometry, load_model, read_geometry
+from mjxpend.task import EnvConfig
 
 
 @struct.dataclass

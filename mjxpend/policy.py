@@ -18,8 +18,6 @@ from mjxpend.config import TrainConfig
 from mjxpend.lqr import lqr_action
 from mjxpend.qlearning import cell_centres, greedy_policy
 
-CONTROLLERS: tuple[str, ...] = ("qlearning", "lqr")
-
 
 @struct.dataclass
 class PolicyParams:

@@ -17,13 +17,14 @@ Approximations are listed in ``NOTES`` (also written to robustness.json).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from mjxpend.task import FACTOR_FIELDS, RangeSpec
 
 if TYPE_CHECKING:
     from mujoco import mjx
@@ -68,16 +69,6 @@ class Physics:
     delay: jax.Array  # () int32 actuation delay [control steps]
 
 
-FACTOR_FIELDS: tuple[str, ...] = (
-    "pole_mass",
-    "pole_length",
-    "torso_mass",
-    "friction",
-    "gain",
-    "joint_speed",
-)
-
-
 def nominal() -> Physics:
     """The unperturbed robot: every factor 1, no noise, no bias, no delay."""
     one = jnp.float32(1.0)
@@ -112,21 +103,6 @@ class Ranges:
     hi: Physics
     bodies: Bodies
     max_delay: int = struct.field(pytree_node=False)  # sets the pending-action buffer (D,)
-
-
-@dataclasses.dataclass(frozen=True)
-class RangeSpec:
-    """Host description of the ranges (from ``EnvConfig``); ``ranges`` makes them arrays."""
-
-    pole_mass: tuple[float, float]
-    pole_length: tuple[float, float]
-    torso_mass: tuple[float, float]
-    friction: tuple[float, float]
-    gain: tuple[float, float]
-    joint_speed: tuple[float, float]
-    noise: tuple[float, float, float, float]  # max std; each episode draws U(0, max)
-    bias: tuple[float, float, float, float]  # half-width; each episode draws U(-b, b)
-    max_delay: int  # each episode draws d uniformly from 0 .. max_delay
 
 
 def ranges(spec: RangeSpec, ids: Bodies) -> Ranges:
@@ -228,24 +204,3 @@ def start(key: jax.Array, r: Ranges, true_obs: jax.Array) -> Randomized:
         pending=initial_pending(r.max_delay),
         key=k_next,
     )
-
-
-def check_spec(spec: RangeSpec, max_delay: int) -> list[tuple[bool, str]]:
-    """(ok, message) checks of a range spec, for ``config.validate``."""
-    checks: list[tuple[bool, str]] = []
-    for name in FACTOR_FIELDS:
-        v: Sequence[float] = getattr(spec, name)
-        flag = "--rand-" + name.replace("_", "-")
-        ok = len(v) == 2 and all(np.isfinite(v)) and 0 < v[0] <= v[1]
-        checks.append((ok, f"{flag} needs LO,HI with 0 < LO <= HI, got {v}"))
-    for name in ("noise", "bias"):
-        v = getattr(spec, name)
-        ok = len(v) == 4 and all(np.isfinite(v)) and all(x >= 0 for x in v)
-        checks.append((ok, f"--rand-{name} needs 4 values >= 0 (x,v,c,w), got {v}"))
-    checks.append(
-        (
-            0 <= spec.max_delay <= max_delay,
-            f"--rand-max-delay must be in 0..{max_delay}, got {spec.max_delay}",
-        )
-    )
-    return checks

@@ -17,33 +17,24 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from mjxpend.choices import check_robot
+
 # Package data (``mjxpend/assets/``), so a wheel install finds the MJCF as well as a checkout.
 ASSETS: Traversable = resources.files("mjxpend") / "assets"
-ROBOTS: tuple[str, ...] = ("model1", "model2")
 LEGS: tuple[str, ...] = ("FL", "FR", "RL", "RR")
 LEG_JOINTS: tuple[str, ...] = ("abduction", "hip", "knee")
 
 
-class UnknownRobotError(ValueError):
-    """Raised for a robot name that has no MJCF in ``mjxpend/assets/``."""
-
-
-def _check(robot: str) -> None:
-    """Raise UnknownRobotError, listing the valid names, unless ``robot`` is one."""
-    if robot not in ROBOTS:
-        raise UnknownRobotError(f"unknown robot {robot!r}; valid robots: {', '.join(ROBOTS)}")
-
-
 def model_path(robot: str) -> Path:
     """Path of the MJCF file for ``robot`` on disk; a clear error lists the valid names."""
-    _check(robot)
+    check_robot(robot)
     # pip installs packages as plain files, where files() is a real directory.
     return Path(str(ASSETS / f"{robot}.xml"))
 
 
 def load_model(robot: str) -> mujoco.MjModel:
     """Compile the MJCF of ``robot`` from the package data."""
-    _check(robot)
+    check_robot(robot)
     # Read through importlib.resources rather than a path so any loader works; the
     # MJCF ``include``s the shared defaults, handed to MuJoCo as named assets.
     xml = (ASSETS / f"{robot}.xml").read_text(encoding="utf-8")

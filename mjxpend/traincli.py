@@ -26,12 +26,10 @@ import sys
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from mjxpend import cores
-from mjxpend.checkpoint import CheckpointError
+# Only JAX-free modules at the top: flags are parsed and checked (``--help``, a usage
+# error) before JAX, MuJoCo and orbax load, which takes seconds (``train``).
 from mjxpend.cli import EXIT_USAGE, Parser, build_parser, config_from_args, fail
 from mjxpend.config import ConfigError, TrainConfig, validate
-from mjxpend.run import NothingToTrainError, StoppedBySignalError, run
-from mjxpend.sweep import expand, parse_grid, plot, run_sweep
 
 # The balance the project aims for: 95 % of fresh 60 s episodes (docs/learning.md, "Balance").
 BALANCE_TARGET = 0.95
@@ -114,6 +112,8 @@ def parse_config(argv: list[str] | None) -> TrainRequest:
     if sweep_items is None and seeds is None:
         return TrainRequest(config, None, None)
     seeds = 1 if seeds is None else seeds
+    from mjxpend.sweep import expand, parse_grid  # a sweep loads JAX anyway
+
     grid = parse_grid(sweep_items or [])
     expand(config, grid, seeds)  # every run of the grid valid, before anything compiles
     return TrainRequest(config, grid, seeds)
@@ -122,7 +122,21 @@ def parse_config(argv: list[str] | None) -> TrainRequest:
 def main(argv: list[str] | None = None) -> int:
     """Parse flags, train, print the summary; the exit codes are in the module docstring."""
     try:
-        config, grid, seeds = parse_config(argv)
+        request = parse_config(argv)
+    except ConfigError as err:
+        fail(str(err), EXIT_USAGE)
+    return train(request)
+
+
+def train(request: TrainRequest) -> int:
+    """Train a parsed request (one run or a sweep) and print its summary; an exit code."""
+    from mjxpend import cores
+    from mjxpend.checkpoint import CheckpointError
+    from mjxpend.run import NothingToTrainError, StoppedBySignalError, run
+    from mjxpend.sweep import plot, run_sweep
+
+    config, grid, seeds = request
+    try:
         if grid is not None:
             results = run_sweep(config, grid, seeds or 1)
             plot(results, Path(config.ckpt_dir) / "sweep.png")

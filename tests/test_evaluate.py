@@ -133,10 +133,10 @@ def test_horizon_is_independent_of_max_steps(params1: EnvParams) -> None:
 
 
 def test_eval_cli_chooses_offscreen_gl_before_mujoco_loads() -> None:
-    """Importing mjxpend loads no mujoco; the eval CLI sets MUJOCO_GL before it does."""
+    """Importing mjxpend loads no mujoco; eval's pipeline sets MUJOCO_GL before it does."""
     code = (
         "import sys, mjxpend; assert 'mujoco' not in sys.modules; "
-        "import mjxpend.evalcli; from mujoco.rendering.classic import gl_context; "
+        "import mjxpend.evalrun; from mujoco.rendering.classic import gl_context; "
         "print(gl_context._MUJOCO_GL)"
     )
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}

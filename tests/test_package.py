@@ -12,9 +12,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
-from helpers import selects_slow
+from helpers import run_script, selects_slow
 
-from mjxpend import _xla, evalcli, robot, traincli
+from mjxpend import _xla, choices, evalcli, robot, traincli
 
 ROOT = Path(__file__).resolve().parent.parent
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
@@ -94,12 +94,12 @@ def test_mjcf_is_package_data() -> None:
     globs = PYPROJECT["tool"]["setuptools"]["package-data"]["mjxpend.assets"]
     shipped = {p.name for g in globs for p in assets.glob(g)}
     assert shipped == {p.name for p in assets.iterdir() if p.suffix == ".xml"}
-    assert {f"{r}.xml" for r in robot.ROBOTS} | {"common.xml"} <= shipped
+    assert {f"{r}.xml" for r in choices.ROBOTS} | {"common.xml"} <= shipped
     # The top-level assets/ users look for is the same directory, not a copy.
     assert (ROOT / "assets").resolve() == assets.resolve()
 
 
-@pytest.mark.parametrize("name", robot.ROBOTS)
+@pytest.mark.parametrize("name", choices.ROBOTS)
 def test_load_model_matches_the_file(name: str) -> None:
     """Compiling from package data (include resolved) gives the model of the file on disk."""
     got = robot.load_model(name)
@@ -132,6 +132,35 @@ def test_console_scripts(capsys: pytest.CaptureFixture[str]) -> None:
             module.main(["--help"])
         assert exc.value.code == 0
         assert flag in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "script, argv",
+    [
+        ("train.py", ["--help"]),
+        ("train.py", ["--robot", "model9"]),  # a usage error: exit 2, one line
+        ("train.py", ["--bins", "8,6,16"]),  # one caught by config.validate
+        ("eval.py", ["--help"]),
+        ("eval.py", ["--episodes", "0"]),
+    ],
+)
+def test_flags_are_checked_before_jax_or_mujoco_loads(script: str, argv: list[str]) -> None:
+    """``--help`` and usage errors answer without importing JAX, MuJoCo or orbax."""
+    code = (
+        "import runpy, sys\n"
+        f"sys.argv = [{script!r}, *{argv!r}]\n"
+        "try:\n"
+        f"    runpy.run_path({script!r}, run_name='__main__')\n"
+        "except SystemExit as exc:\n"
+        "    heavy = sorted({'jax', 'mujoco', 'orbax'} & {m.split('.')[0] for m in sys.modules})\n"
+        "    print('exit', exc.code, 'loaded', heavy)\n"
+    )
+    proc = run_script(["-c", code], timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    code_expected = 0 if argv == ["--help"] else 2
+    assert proc.stdout.strip().splitlines()[-1] == f"exit {code_expected} loaded []", proc.stdout
+    if code_expected:
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
 @pytest.mark.parametrize(

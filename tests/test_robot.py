@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from mjxpend import controller
+from mjxpend.choices import UnknownRobotError
 from mjxpend.env import EnvConfig, settle
-from mjxpend.robot import UnknownRobotError, leg_fk, leg_ik, load_model, model_path, read_geometry
+from mjxpend.robot import leg_fk, leg_ik, load_model, model_path, read_geometry
 
 TABLE1 = {
     "model1": dict(body_length=0.37, body_width=0.25, standing_height=0.52, upper_len=0.25,

@@ -23,7 +23,7 @@ from helpers import Watched, run_script, tiny_config, tiny_flags
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mjxpend import checkpoint, distributed, evalcli, metrics, traincli
+from mjxpend import checkpoint, distributed, evalcli, evalrun, metrics, traincli
 from mjxpend.checkpoint import LockError
 from mjxpend.config import ConfigError, TrainConfig, validate
 from mjxpend.run import NothingToTrainError, StopFlag, StoppedBySignalError, run
@@ -261,7 +261,7 @@ def test_eval_reads_the_newest_complete_checkpoint_while_training_writes(tmp_pat
     parser = evalcli.build_parser()
     ns = parser.parse_args([str(out), "--no-plots", "--out-dir", str(tmp_path / "e")])
     with checkpoint.dir_lock(out):  # as a running train.py holds it
-        target = evalcli.resolve(ns, parser)
+        target = evalrun.resolve(ns)
     assert target.step == 100 and target.q is not None and float(target.q[0, 0]) == 1.5
     assert (partial / "state" / "half").exists()  # eval cleans up nothing of the writer's
 
