@@ -62,10 +62,17 @@ PROBE_GRID: dict[str, tuple[float, ...]] = {
 LOG_X = frozenset({"pole_mass", "friction", "gain", "joint_speed", "torso_mass", "pole_length"})
 
 
-def load_table(path: Path, robot: str) -> tuple[TrainConfig, np.ndarray, int, str]:
-    """(config, the run's policy table, checkpoint step, which table) of a training dir."""
+def load_table(
+    path: Path, robot: str, fill_visits: int | None = None
+) -> tuple[TrainConfig, np.ndarray, int, str]:
+    """(config, the run's policy table, checkpoint step, which table) of a training dir.
+
+    ``fill_visits`` overrides the run's ``--fill-visits`` (a read-time choice).
+    """
     config, flat, step, _ = checkpoint.load(path, None)
     checkpoint.check_arrays(config, flat, step)
+    if fill_visits is not None:
+        config = dataclasses.replace(config, fill_visits=fill_visits)
     if config.robot != robot:
         fail(f"{path} was trained on {config.robot}, not {robot}")
     q, which = checkpoint.choose_table(config, flat, "selected")
@@ -140,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=32, help="episodes per factor value")
     p.add_argument("--seconds", type=float, default=60.0, help="episode length [s]")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--fill-visits", type=int, help="read both tables with this --fill-visits (default: theirs)"
+    )
     p.add_argument("--out", type=Path, default=Path("docs/robustness"))
     p.add_argument(
         "--probe", action="store_true", help="the wide PROBE_GRID; writes probe.json, no figure"
@@ -178,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         if path is None:
             fail(f"{name} needs --{name.split('_')[1]} DIR")
-        cfg, q, step, which = load_table(path, ns.robot)
+        cfg, q, step, which = load_table(path, ns.robot, ns.fill_visits)
         tables[name] = {"config": cfg, "q": q, "dir": str(path), "step": step, "table": which}
     layouts = {(tuple(t["config"].bins), tuple(t["config"].obs_range)) for t in tables.values()}
     if len(layouts) > 1:

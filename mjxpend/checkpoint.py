@@ -23,6 +23,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
+from mjxpend.policy import read_policy
 
 SUBDIR = "checkpoints"
 LOCK_NAME = ".lock"
@@ -321,7 +322,9 @@ def choose_table(
     """(table (K * S, 2), description) of a checkpoint: ``which`` of ``choices.TABLES``.
 
     ``selected`` is the run's policy: the table selection kept when selection ran, else
-    the chunk average when the run averaged, else the last table.
+    the chunk average when the run averaged, else the last table. Tables are returned
+    as the policy reads them (``policy.read_policy``, ``--fill-visits``); the selected
+    one was read so when selection scored it.
     """
     selected = config.select_every > 0 and "best_q" in flat and float(flat["best_score"]) >= 0
     averaged = config.average_chunks > 0 and "avg_q" in flat
@@ -331,6 +334,8 @@ def choose_table(
             f"{int(flat['best_env_step']):,})"
         )
         return flat["best_q"], desc
+    filled = f", cells under {config.fill_visits} visits filled" if config.fill_visits else ""
     if which in ("selected", "average") and averaged:
-        return flat["avg_q"], f"average of the tables over ~{config.average_chunks} chunks"
-    return flat["q"], "last table"
+        desc = f"average of the tables over ~{config.average_chunks} chunks{filled}"
+        return read_policy(config, flat["avg_q"], flat.get("visits")), desc
+    return read_policy(config, flat["q"], flat.get("visits")), f"last table{filled}"

@@ -123,6 +123,12 @@ class TrainConfig:
         "(0 = the last table; docs/learning.md)",
         default=40,
     )
+    fill_visits: int = _help(
+        "the policy reads a cell visited fewer than N times in training (all tables, both "
+        "actions) as its better-visited neighbours vote, not by its own noisy values "
+        "(0 = off; docs/robustness.md, Filling rare cells)",
+        default=0,
+    )
     select_every: int = _help(
         "every this many chunks, run the greedy table on fresh episodes and keep the best "
         "one as the run's policy (0 = the last table; docs/learning.md)",
@@ -262,6 +268,7 @@ def validate(config: TrainConfig) -> TrainConfig:
             config.average_chunks >= 0,
             f"--average-chunks must be >= 0, got {config.average_chunks}",
         ),
+        (config.fill_visits >= 0, f"--fill-visits must be >= 0, got {config.fill_visits}"),
         (config.select_episodes > 0, "--select-episodes must be positive"),
         (
             0.0 <= config.select_seconds <= MAX_BALANCE_SECONDS,

@@ -61,6 +61,12 @@ def build_parser() -> Parser:
         "the chunk average, else the last), the chunk average, or the last one trained "
         "(default: selected)",
     )
+    p.add_argument(
+        "--fill-visits",
+        type=int,
+        help="read cells visited fewer than N times as their neighbours vote (train.py's "
+        "--fill-visits; default: the run's own, 0 turns it off)",
+    )
     p.add_argument("--robot", choices=ROBOTS, help="robot for --controller lqr without DIR")
     p.add_argument("--json", type=Path, help="write eval.json here instead of the output dir")
     p.add_argument(
@@ -92,6 +98,8 @@ def check_args(ns: Any, parser: Parser) -> None:
     """The flags on their own (nothing loaded or compiled); a bad one exits 2 via ``parser``."""
     if ns.episodes <= 0:
         parser.error(f"--episodes must be positive, got {ns.episodes}")
+    if ns.fill_visits is not None and ns.fill_visits < 0:
+        parser.error(f"--fill-visits must be >= 0, got {ns.fill_visits}")
     if ns.perturb_episodes <= 0:
         parser.error(f"--perturb-episodes must be positive, got {ns.perturb_episodes}")
     if ns.seconds is not None and not 0 < ns.seconds <= MAX_EVAL_SECONDS:

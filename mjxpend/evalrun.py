@@ -63,6 +63,8 @@ def resolve(ns: Any) -> Target:
         for w in warnings:
             print(f"warning: {w}", file=sys.stderr)
         checkpoint.check_arrays(config, flat, step)
+        if ns.fill_visits is not None:  # a read-time choice: the trained arrays are the same
+            config = dataclasses.replace(config, fill_visits=ns.fill_visits)
         q, table = checkpoint.choose_table(config, flat, ns.table)
         if ns.robot is not None and ns.robot != config.robot:
             raise ConfigError(

@@ -8,6 +8,7 @@ baseline share one compiled rollout (``evaluate.rollout_jit``).
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +17,7 @@ from flax import struct
 
 from mjxpend.config import TrainConfig
 from mjxpend.lqr import lqr_action
-from mjxpend.qlearning import cell_centres, greedy_policy
+from mjxpend.qlearning import cell_centres, greedy_policy, vote
 
 
 @struct.dataclass
@@ -72,3 +73,60 @@ def lqr_cell_table(config: TrainConfig, gain: jax.Array) -> np.ndarray:
     action = np.asarray(jax.vmap(lambda o: lqr_action(o, gain))(centres.astype(jnp.float32)))
     one = np.eye(2, dtype=np.float32)[action]  # (S, 2) one-hot
     return np.tile(one, (config.tables, 1))  # (K * S, 2)
+
+
+def fill_rare_cells(
+    q: np.ndarray, visits: np.ndarray, bins: tuple[int, ...], min_visits: int
+) -> np.ndarray:
+    """(K * S, 2) ``q`` with each cell visited fewer than ``min_visits`` times re-voted.
+
+    A rare cell's values rest on a handful of updates (or on the initial value), so its
+    greedy action is close to a coin flip. Rings grow outwards from the cells with
+    enough visits (``visits`` (K * S, 2), summed over tables and actions): each rare cell
+    next to a decided one takes the majority action of its decided neighbours along the
+    4 axes (a tie keeps its own vote). Its rows are rewritten so that every table agrees,
+    around the row's mean value. Idempotent, and the identity when no cell is rare.
+    """
+    n_cells = math.prod(bins)
+    tables = np.asarray(q, np.float32).reshape(-1, n_cells, 2)  # (K, S, 2)
+    seen = np.asarray(visits).reshape(-1, n_cells, 2).sum(axis=(0, 2)).reshape(bins)  # (bins)
+    own = np.asarray(jax.vmap(vote, in_axes=1)(jnp.asarray(tables))).reshape(bins)  # (bins)
+    sign = np.where(own > 0, 1.0, -1.0)  # (bins) +1 forward, -1 backward
+    decided = seen >= min_visits
+    filled = np.where(decided, sign, 0.0)
+    while not decided.all():
+        total = np.zeros(bins)  # sum of decided neighbours' signs
+        count = np.zeros(bins)  # decided neighbours
+        for axis in range(len(bins)):
+            for shift in (1, -1):
+                total += _neighbour(np.where(decided, filled, 0.0), axis, shift)
+                count += _neighbour(decided.astype(float), axis, shift)
+        ring = ~decided & (count > 0)
+        if not ring.any():  # nothing decided at all: leave the rest as learned
+            break
+        filled = np.where(ring, np.where(total == 0, sign, np.sign(total)), filled)
+        decided = decided | ring
+    action = np.where(decided, filled > 0, own > 0).reshape(-1)  # (S,) bool
+    rare = (seen < min_visits).reshape(-1)  # (S,)
+    mean = tables.mean(axis=-1)  # (K, S)
+    # A gap of 1e-3 decides every table's argmax without moving the row's value scale.
+    gap = np.where(action, 1e-3, -1e-3).astype(np.float32)  # (S,)
+    rewritten = np.stack([mean - gap, mean + gap], axis=-1)  # (K, S, 2)
+    out = np.where(rare[None, :, None], rewritten, tables)
+    return out.reshape(-1, 2)
+
+
+def _neighbour(a: np.ndarray, axis: int, shift: int) -> np.ndarray:
+    """``a`` moved one cell along ``axis`` (no wrap-around: the edge takes zeros)."""
+    out = np.roll(a, shift, axis)
+    edge = [slice(None)] * a.ndim
+    edge[axis] = 0 if shift == 1 else -1
+    out[tuple(edge)] = 0.0
+    return out
+
+
+def read_policy(config: TrainConfig, q: np.ndarray, visits: np.ndarray | None) -> np.ndarray:
+    """The table as the policy reads it: ``fill_rare_cells`` when ``--fill-visits`` asks."""
+    if not config.fill_visits or visits is None:
+        return np.asarray(q)
+    return fill_rare_cells(q, visits, tuple(config.bins), config.fill_visits)

@@ -31,6 +31,7 @@ from mjxpend.evaluate import (
     horizon_steps,
     success_rate,
 )
+from mjxpend.policy import read_policy
 from mjxpend.trainer import Hyper, TrainState, hyper_from_config, make_train, policy_table
 
 # Selection evaluations draw their own starts: the final evaluation stays independent.
@@ -421,7 +422,7 @@ def train_chunks(
                     config.seed,
                     chunk,
                     select_steps,
-                    table=policy_table(config, ts),
+                    table=read_table(config, ts, policy_table(config, ts)),
                 )
                 prog.select_s += time.perf_counter() - t_select
             metrics.append(out / "metrics.jsonl", record)
@@ -573,12 +574,20 @@ def _run_locked(
     return summary
 
 
+def read_table(config: TrainConfig, ts: TrainState, q: jax.Array) -> np.ndarray:
+    """(K * S, 2) ``q`` gathered to the host as the policy reads it (``--fill-visits``)."""
+    visits = np.asarray(ts.visits) if config.fill_visits else None  # (K * S, 2)
+    return read_policy(config, np.asarray(q), visits)
+
+
 def _final_scores(config: TrainConfig, params: Any, ts: TrainState, evaluate: GreedyEval) -> dict:
     """The run's policy (and, with selection, its last table) on the final fresh episodes."""
     t_eval = time.perf_counter()
-    policy_q = ts.best_q if config.select_every else policy_table(config, ts)
-    tables = [policy_q, ts.q] if config.select_every else [policy_q]
-    tables = [np.asarray(q) for q in tables]  # (K * S, 2) each, gathered from every device
+    # The selected table was read (``read_table``) when selection scored it.
+    policy_q = np.asarray(ts.best_q) if config.select_every else None
+    if policy_q is None:
+        policy_q = read_table(config, ts, policy_table(config, ts))
+    tables = [policy_q, read_table(config, ts, ts.q)] if config.select_every else [policy_q]
     out, *last = final_evaluation(config, params, tables, evaluate)
     if last:
         (last_table,) = last

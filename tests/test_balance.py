@@ -23,7 +23,7 @@ from mjxpend.config import (
 )
 from mjxpend.evaluate import typical_and_worst
 from mjxpend.lqr import lqr_action
-from mjxpend.policy import lqr_cell_table
+from mjxpend.policy import fill_rare_cells, lqr_cell_table, read_policy
 from mjxpend.qlearning import cell_centres, discretize, greedy_policy, vote
 from mjxpend.trainer import criterion_return
 
@@ -83,6 +83,63 @@ def test_lqr_cell_table_acts_as_the_lqr_at_the_cell_centre() -> None:
     np.testing.assert_array_equal(np.asarray(jax.vmap(policy)(obs)), np.asarray(expect))
     # Both actions occur: the table is the LQR's switching surface, not a constant.
     assert 0 < q[: config.n_states, 1].mean() < 1
+
+
+FILL_BINS = (1, 1, 3, 4)  # 12 cells in a 3 x 4 grid of (c, w)
+
+
+def _tables_voting(actions: np.ndarray, k: int = 2) -> np.ndarray:
+    """(K * S, 2) K identical tables whose greedy action per cell is ``actions`` (S,)."""
+    one = np.where(actions[:, None] == 1, [[0.0, 1.0]], [[1.0, 0.0]]).astype(np.float32)
+    return np.tile(one + 50.0, (k, 1))
+
+
+def _voted(q: np.ndarray) -> np.ndarray:
+    """(S,) the vote of ``q``'s tables per cell."""
+    n = int(np.prod(FILL_BINS))
+    tables = jnp.asarray(q).reshape(-1, n, 2)
+    return np.asarray(jax.vmap(vote, in_axes=1)(tables))
+
+
+def test_fill_rare_cells_takes_the_decided_neighbours_majority() -> None:
+    """Rare cells take their decided neighbours' majority, ring by ring; the rest is kept."""
+    learned = np.array([1, 1, 0, 0,
+                        1, 0, 1, 0,
+                        1, 1, 0, 0])  # fmt: skip
+    visits = np.full((2 * 12, 2), 50.0)  # per table row and action: 200 a cell in all
+    rare = [5, 6, 7]  # row 1, columns 1..3
+    for cell in rare:
+        visits[[cell, 12 + cell]] = 0.0
+    q = _tables_voting(learned)
+    out = fill_rare_cells(q, visits, FILL_BINS, min_visits=100)
+    got = _voted(out)
+    decided = [i for i in range(12) if i not in rare]
+    np.testing.assert_array_equal(
+        out.reshape(2, 12, 2)[:, decided], q.reshape(2, 12, 2)[:, decided]
+    )
+    # Cell 5: decided neighbours 1 (1), 9 (1), 4 (1): action 1. Cell 7: 3 (0), 11 (0): 0.
+    # Cell 6 (2 -> 0, 10 -> 0, its rare neighbours not yet decided): 0.
+    assert got[5] == 1 and got[6] == 0 and got[7] == 0
+    # Every table agrees in a filled cell, and the row keeps the table's value scale.
+    rows = out.reshape(2, 12, 2)[:, rare]  # (K, 3, 2)
+    assert (np.argmax(rows, -1) == got[rare]).all()
+    np.testing.assert_allclose(rows.mean(-1), 50.5, atol=1e-3)
+    np.testing.assert_array_equal(fill_rare_cells(out, visits, FILL_BINS, 100), out)  # idempotent
+
+
+def test_fill_rare_cells_grows_rings_and_keeps_a_table_without_rare_cells() -> None:
+    """A rare cell two cells from any decided one is filled through the ring between."""
+    learned = np.zeros(12, int)
+    learned[[0, 1, 4]] = 1  # the decided corner votes forward
+    visits = np.zeros((12, 2))
+    visits[[0, 1, 4], :] = 500.0  # one table; only the corner cells are decided
+    q = _tables_voting(learned, k=1)
+    got = _voted(fill_rare_cells(q, visits, FILL_BINS, min_visits=100))
+    np.testing.assert_array_equal(got, np.ones(12, int))  # the whole grid follows the corner
+    busy = np.full((12, 2), 500.0)
+    np.testing.assert_array_equal(fill_rare_cells(q, busy, FILL_BINS, 100), q)
+    config = TrainConfig(bins=FILL_BINS, tables=1)
+    np.testing.assert_array_equal(read_policy(config, q, visits), q)  # --fill-visits 0: off
 
 
 def test_each_env_learns_into_its_own_table(tiny_trainer: SimpleNamespace) -> None:
@@ -172,6 +229,7 @@ def test_eval_horizon_and_starts(tmp_path: Path) -> None:
         (["--init-angle-deg", "-1"], "--init-angle-deg must be >= 0"),
         (["--init-rate-deg", "nan"], "--init-rate-deg must be >= 0"),
         (["--init-angle-deg", "4.1"], "below the 4.1 deg termination tilt"),
+        (["--fill-visits", "-2"], "--fill-visits must be >= 0"),
         (["--seconds", "600", "--episodes", "1000"], "use fewer episodes or --seconds"),
     ],
 )

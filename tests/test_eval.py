@@ -136,6 +136,28 @@ def test_eval_table_choice(ckpt: Path, tmp_path: Path) -> None:
     assert checkpoint.choose_table(on, unscored, "selected")[0] is q
 
 
+def test_eval_fill_visits_reads_rare_cells_from_their_neighbours(
+    ckpt: Path, tmp_path: Path
+) -> None:
+    """--fill-visits N rewrites the rare cells of the table read, and says so."""
+    config = TrainConfig(env=EnvConfig(robot="model1"), tables=1, fill_visits=10)
+    n = config.n_states
+    q = np.zeros((n, 2), np.float32)
+    q[:, 1] = 1.0  # forward everywhere ...
+    q[0] = [1.0, 0.0]  # ... but in cell 0, which training barely visited
+    visits = np.full((n, 2), 100.0)
+    visits[0] = 1.0
+    chosen, desc = checkpoint.choose_table(config, {"q": q, "visits": visits}, "last")
+    assert np.argmax(chosen[0]) == 1 and np.array_equal(chosen[1:], q[1:])
+    assert "under 10 visits filled" in desc
+    off = dataclasses.replace(config, fill_visits=0)
+    assert checkpoint.choose_table(off, {"q": q, "visits": visits}, "last")[0] is q
+    target = tmp_path / "filled.json"
+    args = [str(ckpt), *EVAL_SHAPE, "--no-plots", "--json", str(target), "--fill-visits", "5"]
+    assert eval_main(args) == 0
+    assert "under 5 visits filled" in json.loads(target.read_text())["table"]
+
+
 def _corrupt(ckpt: Path, tmp_path: Path, kind: str) -> Path:
     bad = tmp_path / kind
     shutil.copytree(ckpt, bad, ignore=shutil.ignore_patterns("eval"))

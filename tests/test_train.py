@@ -103,6 +103,7 @@ def test_cli_smoke_writes_outputs(tmp_path) -> None:
         (["--bins", "6,0,10,10"], "--bins must all be positive"),
         (["--bins", "1000,1000,1000,1000"], "GiB"),
         (["--bins", "a,b"], "comma-separated ints"),
+        (["--fill-visits", "-1"], "--fill-visits must be >= 0"),
         (["--no-such-flag"], "unrecognized arguments"),
     ],
 )
