@@ -142,6 +142,32 @@ def test_fill_rare_cells_grows_rings_and_keeps_a_table_without_rare_cells() -> N
     np.testing.assert_array_equal(read_policy(config, q, visits), q)  # --fill-visits 0: off
 
 
+def test_the_run_reads_its_tables_with_its_fill(tiny_trainer: SimpleNamespace) -> None:
+    """``run.read_table``: the gathered table, filled from the run's visits when asked."""
+    from mjxpend.run import read_table
+
+    config = tiny_trainer.config
+    k, n = config.tables, config.n_states
+    q = np.zeros((k * n, 2), np.float32)
+    q[:, 1] = 1.0  # forward in every cell of every table ...
+    q[::n] = [1.0, 0.0]  # ... but backward in cell 0, which training barely visited
+    visits = np.full((k * n, 2), 100, np.int32)
+    visits[::n] = 0
+    ts = tiny_trainer.init(jax.random.key(0))
+    ts = ts.replace(visits=jnp.asarray(visits, ts.visits.dtype))
+    plain = read_table(config, ts, jnp.asarray(q))
+    np.testing.assert_array_equal(plain, q)  # --fill-visits 0: the table as trained
+    filled = read_table(dataclasses.replace(config, fill_visits=10), ts, jnp.asarray(q))
+    assert _votes(plain, config)[0] == 0 and _votes(filled, config)[0] == 1
+    np.testing.assert_array_equal(_votes(filled, config)[1:], _votes(plain, config)[1:])
+
+
+def _votes(q: np.ndarray, config: TrainConfig) -> np.ndarray:
+    """(S,) each cell's vote over the K tables of ``q``."""
+    tables = jnp.asarray(q).reshape(config.tables, config.n_states, 2)
+    return np.asarray(jax.vmap(vote, in_axes=1)(tables))
+
+
 def test_each_env_learns_into_its_own_table(tiny_trainer: SimpleNamespace) -> None:
     """With K tables, env e updates only table e // (B / K): K disjoint row blocks."""
     config = tiny_trainer.config
