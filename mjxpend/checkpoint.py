@@ -27,7 +27,6 @@ from mjxpend.policy import read_policy
 
 SUBDIR = "checkpoints"
 LOCK_NAME = ".lock"
-# Which Q-table of a checkpoint to use: the run's policy, the chunk average, the last.
 log = logging.getLogger(__name__)
 
 

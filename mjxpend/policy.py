@@ -69,8 +69,8 @@ def lqr_cell_table(config: TrainConfig, gain: jax.Array) -> np.ndarray:
     The LQR written into ``config``'s layout: what a table of these cells can hold at
     best, with no learning (the value 1 marks the chosen action; the K tables agree).
     """
-    centres = jnp.asarray(cell_centres(tuple(config.bins), tuple(config.obs_range)))  # (S, 4)
-    action = np.asarray(jax.vmap(lambda o: lqr_action(o, gain))(centres.astype(jnp.float32)))
+    centres = cell_centres(tuple(config.bins), tuple(config.obs_range))  # (S, 4)
+    action = np.asarray(jax.vmap(lambda o: lqr_action(o, gain))(jnp.asarray(centres, jnp.float32)))
     one = np.eye(2, dtype=np.float32)[action]  # (S, 2) one-hot
     return np.tile(one, (config.tables, 1))  # (K * S, 2)
 
@@ -95,12 +95,9 @@ def fill_rare_cells(
     decided = seen >= min_visits
     filled = np.where(decided, sign, 0.0)
     while not decided.all():
-        total = np.zeros(bins)  # sum of decided neighbours' signs
-        count = np.zeros(bins)  # decided neighbours
-        for axis in range(len(bins)):
-            for shift in (1, -1):
-                total += _neighbour(np.where(decided, filled, 0.0), axis, shift)
-                count += _neighbour(decided.astype(float), axis, shift)
+        # ``filled`` is 0 wherever undecided, so the neighbours' sum counts decided ones only.
+        total = sum(_neighbour(filled, a, s) for a in range(len(bins)) for s in (1, -1))
+        count = sum(_neighbour(decided * 1.0, a, s) for a in range(len(bins)) for s in (1, -1))
         ring = ~decided & (count > 0)
         if not ring.any():  # nothing decided at all: leave the rest as learned
             break

@@ -583,11 +583,10 @@ def read_table(config: TrainConfig, ts: TrainState, q: jax.Array) -> np.ndarray:
 def _final_scores(config: TrainConfig, params: Any, ts: TrainState, evaluate: GreedyEval) -> dict:
     """The run's policy (and, with selection, its last table) on the final fresh episodes."""
     t_eval = time.perf_counter()
-    # The selected table was read (``read_table``) when selection scored it.
-    policy_q = np.asarray(ts.best_q) if config.select_every else None
-    if policy_q is None:
-        policy_q = read_table(config, ts, policy_table(config, ts))
-    tables = [policy_q, read_table(config, ts, ts.q)] if config.select_every else [policy_q]
+    if config.select_every:  # the selected table was read (``read_table``) when scored
+        tables = [np.asarray(ts.best_q), read_table(config, ts, ts.q)]
+    else:
+        tables = [read_table(config, ts, policy_table(config, ts))]
     out, *last = final_evaluation(config, params, tables, evaluate)
     if last:
         (last_table,) = last

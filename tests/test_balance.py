@@ -94,10 +94,9 @@ def _tables_voting(actions: np.ndarray, k: int = 2) -> np.ndarray:
     return np.tile(one + 50.0, (k, 1))
 
 
-def _voted(q: np.ndarray) -> np.ndarray:
-    """(S,) the vote of ``q``'s tables per cell."""
-    n = int(np.prod(FILL_BINS))
-    tables = jnp.asarray(q).reshape(-1, n, 2)
+def _votes(q: np.ndarray, n_cells: int = int(np.prod(FILL_BINS))) -> np.ndarray:
+    """(S,) each cell's vote over the tables stacked in ``q`` (K * S, 2)."""
+    tables = jnp.asarray(q).reshape(-1, n_cells, 2)  # (K, S, 2)
     return np.asarray(jax.vmap(vote, in_axes=1)(tables))
 
 
@@ -112,7 +111,7 @@ def test_fill_rare_cells_takes_the_decided_neighbours_majority() -> None:
         visits[[cell, 12 + cell]] = 0.0
     q = _tables_voting(learned)
     out = fill_rare_cells(q, visits, FILL_BINS, min_visits=100)
-    got = _voted(out)
+    got = _votes(out)
     decided = [i for i in range(12) if i not in rare]
     np.testing.assert_array_equal(
         out.reshape(2, 12, 2)[:, decided], q.reshape(2, 12, 2)[:, decided]
@@ -134,7 +133,7 @@ def test_fill_rare_cells_grows_rings_and_keeps_a_table_without_rare_cells() -> N
     visits = np.zeros((12, 2))
     visits[[0, 1, 4], :] = 500.0  # one table; only the corner cells are decided
     q = _tables_voting(learned, k=1)
-    got = _voted(fill_rare_cells(q, visits, FILL_BINS, min_visits=100))
+    got = _votes(fill_rare_cells(q, visits, FILL_BINS, min_visits=100))
     np.testing.assert_array_equal(got, np.ones(12, int))  # the whole grid follows the corner
     busy = np.full((12, 2), 500.0)
     np.testing.assert_array_equal(fill_rare_cells(q, busy, FILL_BINS, 100), q)
@@ -158,14 +157,8 @@ def test_the_run_reads_its_tables_with_its_fill(tiny_trainer: SimpleNamespace) -
     plain = read_table(config, ts, jnp.asarray(q))
     np.testing.assert_array_equal(plain, q)  # --fill-visits 0: the table as trained
     filled = read_table(dataclasses.replace(config, fill_visits=10), ts, jnp.asarray(q))
-    assert _votes(plain, config)[0] == 0 and _votes(filled, config)[0] == 1
-    np.testing.assert_array_equal(_votes(filled, config)[1:], _votes(plain, config)[1:])
-
-
-def _votes(q: np.ndarray, config: TrainConfig) -> np.ndarray:
-    """(S,) each cell's vote over the K tables of ``q``."""
-    tables = jnp.asarray(q).reshape(config.tables, config.n_states, 2)
-    return np.asarray(jax.vmap(vote, in_axes=1)(tables))
+    assert _votes(plain, n)[0] == 0 and _votes(filled, n)[0] == 1
+    np.testing.assert_array_equal(_votes(filled, n)[1:], _votes(plain, n)[1:])
 
 
 def test_each_env_learns_into_its_own_table(tiny_trainer: SimpleNamespace) -> None:
