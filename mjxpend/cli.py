@@ -94,7 +94,8 @@ def build_parser(prog: str, description: str, skip: frozenset[str] = frozenset()
         default=argparse.SUPPRESS,
         help="base settings the other flags override: default (a controller that balances; "
         "docs/learning.md) or paper (Table 2's eps/alpha minimums, one-step eq. 5, "
-        "500-step episodes, one table, stop when solved) (default: default)",
+        "500-step episodes, one table, stop when solved) or randomized (--randomize with the "
+        "best model-error recipe; docs/robustness.md) (default: default)",
     )
     _add_fields(parser, TrainConfig, skip)
     return parser

@@ -76,7 +76,7 @@ class TrainConfig:
         "final epsilon ('paper': the paper's value for the robot)", default=0.3
     )
     alpha_min: float | None = _help(
-        "final alpha ('paper': the paper's value for the robot)", default=0.001
+        "final alpha ('paper': the paper's value for the robot)", default=0.0003
     )
     gamma: float = _help("discount factor", default=0.99)
     eps_decay_steps: int = _help(
@@ -314,10 +314,17 @@ def validate(config: TrainConfig) -> TrainConfig:
     return config
 
 
-PRESETS: tuple[str, ...] = ("default", "paper")
+PRESETS: tuple[str, ...] = ("default", "paper", "randomized")
 # The layout the paper preset's README numbers were measured with (the default until the
 # x bins went from 6 to 8); the paper's own coarse bins never learn here (docs/learning.md).
 PAPER_PRESET_BINS: tuple[int, ...] = (6, 6, 16, 16)
+
+
+# --preset randomized: the best model-error recipe measured (docs/robustness.md).
+RANDOMIZED_ALPHA_MIN = 0.001
+RANDOMIZED_TOTAL_STEPS = 8_000_000
+RANDOMIZED_GAMMA = 0.995
+RANDOMIZED_FILL_VISITS = 1000
 
 
 def preset_config(name: str) -> TrainConfig:
@@ -327,7 +334,9 @@ def preset_config(name: str) -> TrainConfig:
     per-robot eps/alpha minimums, the one-step TD target of eq. 5 with one alpha for
     every cell, 500-step training episodes, one table (its last state is the policy),
     and a stop once the criterion holds (the eps/alpha decays of one table: every
-    transition updates it).
+    transition updates it). ``randomized`` trains under ``--randomize`` with the best
+    model-error recipe measured: alpha floor 0.001, 8M transitions, gamma 0.995 and
+    ``--fill-visits 1000``.
     """
     if name == "default":
         return TrainConfig()
@@ -344,6 +353,16 @@ def preset_config(name: str) -> TrainConfig:
             eps_decay_steps=200_000,
             alpha_decay_steps=400_000,
             stop_when_solved=True,
+        )
+    if name == "randomized":
+        # Randomized physics is a harder target to track than the nominal robot: at the
+        # nominal default's alpha floor its table held fewer perturbations (robustness.md).
+        return TrainConfig(
+            env=EnvConfig(randomize=True),
+            alpha_min=RANDOMIZED_ALPHA_MIN,
+            total_steps=RANDOMIZED_TOTAL_STEPS,
+            gamma=RANDOMIZED_GAMMA,
+            fill_visits=RANDOMIZED_FILL_VISITS,
         )
     raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
 

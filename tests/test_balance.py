@@ -195,6 +195,25 @@ def test_paper_preset_fields() -> None:
         preset_config("fast")
 
 
+def test_randomized_preset_fields() -> None:
+    """--preset randomized: --randomize with the model-error recipe; flags still override."""
+    robust = preset_config("randomized")
+    default = TrainConfig()
+    assert robust.env.randomize and not default.env.randomize
+    assert robust.alpha_min == 0.001 > default.alpha_min
+    assert (robust.total_steps, robust.gamma, robust.fill_visits) == (8_000_000, 0.995, 1000)
+    # Everything else is the default's: the same layout, tables and episodes.
+    assert (robust.bins, robust.tables, robust.env.max_steps) == (
+        default.bins,
+        default.tables,
+        default.env.max_steps,
+    )
+    parser = cli.build_parser("train.py", "test")
+    args = ["--preset", "randomized", "--robot", "model1", "--alpha-min", "0.002"]
+    config = cli.config_from_args(parser.parse_args(args))
+    assert config.robot == "model1" and config.env.randomize and config.alpha_min == 0.002
+
+
 def test_unknown_preset_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
     """A preset that does not exist: one usage line, exit 2."""
     with pytest.raises(SystemExit) as exc:

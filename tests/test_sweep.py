@@ -11,7 +11,8 @@ import pytest
 from helpers import MJX_TIMEOUT_S, tiny_config
 
 from mjxpend import sweep
-from mjxpend.config import ConfigError
+from mjxpend.config import ConfigError, TrainConfig
+from mjxpend.task import EnvConfig
 from mjxpend.trainer import Hyper, hyper_from_config
 
 pytestmark = pytest.mark.timeout(MJX_TIMEOUT_S)
@@ -77,6 +78,9 @@ def test_hyper_from_config_resolves_paper_defaults(tmp_path) -> None:
     """Unset eps/alpha minimums ('paper') take the paper's per-robot values."""
     h = hyper_from_config(tiny_config(tmp_path, eps_min=None, alpha_min=None))
     assert float(h.eps_min) == pytest.approx(0.1) and float(h.alpha_min) == pytest.approx(0.1)
-    # The defaults are the balance round's, the same for both robots.
-    h = hyper_from_config(tiny_config(tmp_path))
-    assert float(h.eps_min) == pytest.approx(0.3) and float(h.alpha_min) == pytest.approx(0.001)
+    # The defaults are the balance round's: set values, the same for both robots.
+    default = TrainConfig()
+    for robot in ("model1", "model2"):
+        h = hyper_from_config(tiny_config(tmp_path, env=EnvConfig(robot=robot)))
+        assert float(h.eps_min) == pytest.approx(default.eps_min)
+        assert float(h.alpha_min) == pytest.approx(default.alpha_min)
