@@ -355,8 +355,8 @@ def preset_config(name: str) -> TrainConfig:
             stop_when_solved=True,
         )
     if name == "randomized":
-        # Randomized physics is a harder target to track than the nominal robot: at the
-        # nominal default's alpha floor its table held fewer perturbations (robustness.md).
+        # Not the nominal default's alpha floor: at 0.0003 a randomized table held far
+        # fewer perturbations (docs/robustness.md, "The alpha floor and randomized physics").
         return TrainConfig(
             env=EnvConfig(randomize=True),
             alpha_min=RANDOMIZED_ALPHA_MIN,
