@@ -45,7 +45,7 @@ import numpy as np
 from mjxpend.choices import BATCH_UPDATES, TD_OPERATORS
 from mjxpend.cli import build_parser as train_parser
 from mjxpend.cli import config_from_args
-from mjxpend.config import TrainConfig, validate
+from mjxpend.config import PAPER_EPISODE_STEPS, TrainConfig, validate
 from mjxpend.controller import nominal_feet, stand_targets
 from mjxpend.env import EnvConfig, settle
 from mjxpend.robot import leg_ik, load_model, read_geometry
@@ -73,6 +73,8 @@ class PeerConsts:
     lower_len: float
     substeps: int
     max_steps: int
+    cut_prob: float  # per-step chance of a random cut past cut_after (0: off)
+    cut_after: int  # no cut before this step: the criterion's whole episode
     leg_ctrl: np.ndarray  # (12,) actuator ids
     root_qpos: int
     root_dof: int
@@ -80,7 +82,9 @@ class PeerConsts:
     pole_dof: int
 
     @classmethod
-    def from_model(cls, mj_model: mujoco.MjModel, config: EnvConfig) -> PeerConsts:
+    def from_model(
+        cls, mj_model: mujoco.MjModel, config: EnvConfig, cut_after: int = PAPER_EPISODE_STEPS
+    ) -> PeerConsts:
         """Settle the robot natively and collect the constants, as ``make_params`` does."""
         geom = read_geometry(mj_model)
         settled = settle(mj_model, geom, config.settle_s)
@@ -101,6 +105,8 @@ class PeerConsts:
             lower_len=geom.lower_len,
             substeps=config.substeps,
             max_steps=config.max_steps,
+            cut_prob=1.0 / config.cut_steps if config.cut_steps > 0 else 0.0,
+            cut_after=cut_after,
             leg_ctrl=np.asarray(geom.actuator_ids),
             root_qpos=geom.root_qpos_adr,
             root_dof=geom.root_dof_adr,
@@ -488,6 +494,9 @@ class NativeEnvs:
         out = (np.abs(obs[:, 2]) >= k.angle_limit) | (np.abs(obs[:, 0]) >= k.x_limit)  # (B,)
         terminated = out | fault
         truncated = (self.t >= k.max_steps) & ~terminated
+        if k.cut_prob > 0:  # env.random_cut's rule, from numpy's stream
+            cut = self.rng.random(len(self.t)) < k.cut_prob  # (B,)
+            truncated |= cut & (self.t > k.cut_after) & ~terminated
         done = terminated | truncated
         tr = Transition(
             final_obs=obs,
@@ -516,7 +525,7 @@ class NativeTrainer:
     ) -> None:
         self.config = validate(config)
         self.model = load_model(config.robot)
-        self.k = PeerConsts.from_model(self.model, config.env)
+        self.k = PeerConsts.from_model(self.model, config.env, config.criterion_steps)
         self.rng = np.random.default_rng(config.seed if seed is None else seed)
         b = config.num_envs
         self.envs = NativeEnvs(self.model, self.k, b, self.rng, physics, threads)

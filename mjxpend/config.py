@@ -279,6 +279,10 @@ def validate(config: TrainConfig) -> TrainConfig:
         (e.substeps > 0, f"--substeps must be positive, got {e.substeps}"),
         (e.delta_mm > 0, f"--delta-mm must be positive, got {e.delta_mm}"),
         (e.max_steps > 0, f"--max-steps must be positive, got {e.max_steps}"),
+        (
+            e.cut_steps == 0 or e.cut_steps >= 1,
+            f"--cut-steps must be 0 (off) or >= 1, got {e.cut_steps}",
+        ),
         (e.init_angle_deg >= 0 and e.init_rate_deg >= 0, "start ranges must be >= 0"),
         (e.angle_limit_deg > 0 and e.x_limit_cm > 0, "limits must be positive"),
     ]
@@ -295,6 +299,7 @@ def validate(config: TrainConfig) -> TrainConfig:
         ("angle-limit-deg", (e.angle_limit_deg,)),
         ("x-limit-cm", (e.x_limit_cm,)),
         ("settle-s", (e.settle_s,)),
+        ("cut-steps", (e.cut_steps,)),
     ):
         checks.append((all(math.isfinite(v) for v in value), f"--{name} must be finite"))
     for name in ("eps_min", "alpha_min"):

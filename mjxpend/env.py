@@ -14,7 +14,8 @@ terminating step.
 Termination: ``terminated`` when ``|c| >= 4.1 deg`` or ``|x| >= 4.2 cm`` or the physics
 produced a non-finite state; ``truncated`` when the episode reaches ``max_steps``
 (12,000 by default, 60 s; the paper's 500 with ``--preset paper``) without
-terminating. The two flags are never both set. After either, the env
+terminating, or, in training with ``EnvConfig.cut_steps``, at a random step past
+``cut_after`` (``random_cut``). The two flags are never both set. After either, the env
 auto-resets to a freshly drawn random start; ``final_obs`` keeps the observation
 before the reset for learning.
 
@@ -71,6 +72,12 @@ class EnvParams:
     pole_dof: int = struct.field(pytree_node=False)
     # Randomized physics: where each reset draws its episode from; None: the nominal robot.
     randomize: Ranges | None = None
+    # Random cuts (``EnvConfig.cut_steps``): the per-step chance () that a training
+    # episode is truncated early; None: only ``max_steps`` truncates.
+    cut_prob: jax.Array | None = None
+    # No cut before this step, so an episode's first ``cut_after`` steps (the paper's
+    # criterion counts its first 500) are whole; the trainer sets it.
+    cut_after: int = struct.field(pytree_node=False, default=0)
 
     @property
     def control_dt(self) -> jax.Array:
@@ -145,6 +152,7 @@ def make_params(
         pole_qpos=geom.pole_qpos_adr,
         pole_dof=geom.pole_dof_adr,
         randomize=rand,
+        cut_prob=f32(1.0 / config.cut_steps) if config.cut_steps > 0 else None,
     )
 
 
@@ -329,9 +337,27 @@ def physics_step(state: State, action: jax.Array, params: EnvParams) -> State:
     )
 
 
+def random_cut(nxt: State, key: jax.Array, params: EnvParams) -> State:
+    """``nxt`` truncated with chance ``cut_prob`` if past ``cut_after`` and not terminated.
+
+    A cut is a truncation (the learner bootstraps through it), so it changes which
+    states training visits, not what an action is worth: more episodes, more starts.
+    """
+    # fold_in leaves ``key``'s own splits (the reset's) as they are without a cut.
+    u = jax.random.uniform(jax.random.fold_in(key, 1))  # () in [0, 1)
+    cut = (nxt.t > params.cut_after) & ~nxt.terminated & (u < params.cut_prob)
+    truncated = nxt.truncated | cut
+    return nxt.replace(
+        truncated=truncated,
+        episode_length=jnp.where(nxt.terminated | truncated, nxt.t, 0),
+    )
+
+
 def step(state: State, action: jax.Array, params: EnvParams) -> State:
     """One control step with auto-reset to a fresh random start when the episode ends."""
     nxt = physics_step(state, action, params)
+    if params.cut_prob is not None:
+        nxt = random_cut(nxt, state.key, params)
     done = nxt.terminated | nxt.truncated
     k_reset, k_keep = jax.random.split(state.key)
     fresh = reset(k_reset, params)

@@ -69,6 +69,14 @@ class EnvConfig:
             "(12,000 = 60 s at 5 ms; the paper's episode is 500)"
         },
     )
+    cut_steps: float = dataclasses.field(
+        default=0.0,
+        metadata={
+            "help": "past its first --criterion-steps, a training episode is cut (truncated, "
+            "bootstrapped) at random, after this many more steps on average, so fresh "
+            "starts recur (docs/learning.md, 'Random cuts'); 0: only --max-steps cuts"
+        },
+    )
     settle_s: float = dataclasses.field(
         default=1.5, metadata={"help": "native settling before the start pose is taken [s]"}
     )

@@ -275,6 +275,8 @@ def make_train(
     and the run follows the same update semantics as one unsharded batch.
     """
     params = envlib.make_params(config.env) if params is None else params
+    # A random cut never shortens the part of an episode the paper's criterion counts.
+    params = params.replace(cut_after=config.criterion_steps)
     bins = tuple(config.bins)
     ranges = jnp.asarray(config.obs_range, dtype=jnp.float32)  # (4,)
     n_envs = config.num_envs

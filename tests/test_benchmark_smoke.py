@@ -171,6 +171,17 @@ def test_native_peer_matches_jax(params1: envlib.EnvParams) -> None:
     assert int(learner.visits.sum()) == 300 - learner.physics_faults
 
 
+def test_native_peer_cuts_like_env() -> None:
+    """``--cut-steps`` in the peer follows ``env.random_cut``: a truncation past cut_after."""
+    model = load_model("model1")
+    k = peer.PeerConsts.from_model(model, EnvConfig(robot="model1", cut_steps=1.0), cut_after=3)
+    envs = peer.NativeEnvs(model, k, 4, np.random.default_rng(0))
+    for t in range(1, 5):  # 20 ms from a tilt of at most 1 deg: nothing terminates
+        tr = envs.step(np.full(4, t % 2))
+        assert not tr.terminated.any() and tr.truncated.any() == (t == 4)
+    assert tr.truncated.all() and (tr.episode_length == 4).all() and (envs.t == 0).all()
+
+
 def test_batched_peer_steps_like_one_env_peer() -> None:
     """8 envs stepped by mujoco.rollout or a thread pool = 8 one-env peers, same actions."""
     # 12 steps per episode: the comparison crosses a truncation and its auto-reset.
@@ -311,3 +322,25 @@ def test_greedy_probe_smoke(tmp_path: Path) -> None:
         assert 0.0 <= rec["greedy_success_rate"] <= 1.0
         assert 1 <= rec["greedy_mean_length"] <= 10
     assert "final greedy" in proc.stdout
+
+
+@pytest.mark.slow  # the experiment smoke: failing_starts.py end to end on a tiny run
+@pytest.mark.timeout(SMOKE_TIMEOUT_S + 30)
+def test_failing_starts_smoke(tmp_path: Path, tiny_run) -> None:
+    """failing_starts.py plays the run, the LQR and the LQR cells on the same starts."""
+    out = tmp_path / "failing.json"
+    proc = _run_bench(
+        EXPERIMENTS / "failing_starts.py",
+        str(tiny_run.dir),
+        "--episodes=3",
+        "--steps=20",
+        f"--json={out}",
+    )
+    report = json.loads(out.read_text())
+    results = report["results"]
+    assert set(results) == {str(tiny_run.dir), "lqr_cells", "lqr"}
+    assert results["lqr"]["success_rate"] == 1.0  # 0.1 s from a 1 deg start: the LQR holds
+    for res in results.values():
+        assert len(res["failed"]) == round(3 * (1.0 - res["success_rate"]))
+        assert all(0 < r["steps"] < 20 and abs(r["c0_deg"]) <= 1.0 for r in res["failed"])
+    assert "starts failed by more than one controller" in proc.stdout

@@ -121,6 +121,40 @@ def test_truncation_through_step(params1, step_jit, reset_jit) -> None:
     assert int(nxt.t) == 0  # auto-reset
 
 
+def test_random_cut_only_past_cut_after_and_never_a_termination(params1, reset_jit) -> None:
+    """A cut truncates a live episode past ``cut_after``; a termination stays one."""
+    params = params1.replace(cut_prob=jnp.float32(1.0), cut_after=10)
+    state = reset_jit(jax.random.key(0), params1)
+    key = jax.random.key(1)
+    for t, terminated, want in ((10, False, False), (11, False, True), (11, True, False)):
+        nxt = state.replace(t=jnp.int32(t), terminated=jnp.array(terminated))
+        cut = envlib.random_cut(nxt, key, params)
+        assert bool(cut.truncated) == want and bool(cut.terminated) == terminated
+        assert int(cut.episode_length) == (t if want or terminated else 0)
+    never = envlib.random_cut(state.replace(t=jnp.int32(11)), key, params.replace(cut_prob=0.0))
+    assert not bool(never.truncated)
+
+
+def test_random_cut_rate_matches_cut_steps(params1, reset_jit) -> None:
+    """Past ``cut_after`` a live episode is cut with chance 1 / cut_steps per step."""
+    params = params1.replace(cut_prob=jnp.float32(1.0 / 4.0), cut_after=0)
+    state = reset_jit(jax.random.key(0), params1).replace(t=jnp.int32(1))
+    keys = jax.random.split(jax.random.key(2), 4000)
+    cuts = jax.vmap(lambda k: envlib.random_cut(state, k, params).truncated)(keys)  # (4000,)
+    assert abs(float(jnp.mean(cuts)) - 0.25) < 0.03  # 4 sigma of 4000 draws
+
+
+def test_step_cuts_with_cut_steps(step_jit, reset_jit) -> None:
+    """``cut_steps`` reaches ``step``: a cut there is a truncation with an auto-reset."""
+    config = envlib.EnvConfig(robot="model1", cut_steps=1.0)  # every step past cut_after
+    params = envlib.make_params(config).replace(cut_after=3)
+    state = reset_jit(jax.random.key(0), params)
+    for t in range(1, 5):
+        state = step_jit(state, jnp.int32(t % 2), params)
+        assert bool(state.truncated) == (t == 4) and not bool(state.terminated)
+    assert int(state.episode_length) == 4 and int(state.t) == 0
+
+
 def test_auto_reset_fresh_start_keeps_terminal_obs(params1, step_jit, reset_jit) -> None:
     """A terminating step returns the pre-reset obs in final_obs and a new random start."""
     state = reset_jit(jax.random.key(1), params1)

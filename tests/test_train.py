@@ -104,6 +104,8 @@ def test_cli_smoke_writes_outputs(tmp_path) -> None:
         (["--bins", "1000,1000,1000,1000"], "GiB"),
         (["--bins", "a,b"], "comma-separated ints"),
         (["--fill-visits", "-1"], "--fill-visits must be >= 0"),
+        (["--cut-steps", "0.5"], "--cut-steps must be 0 (off) or >= 1"),
+        (["--cut-steps", "nan"], "--cut-steps must be 0 (off) or >= 1"),
         (["--no-such-flag"], "unrecognized arguments"),
     ],
 )
