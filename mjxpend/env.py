@@ -343,7 +343,7 @@ def random_cut(nxt: State, key: jax.Array, params: EnvParams) -> State:
     A cut is a truncation (the learner bootstraps through it), so it changes which
     states training visits, not what an action is worth: more episodes, more starts.
     """
-    # fold_in leaves ``key``'s own splits (the reset's) as they are without a cut.
+    # A draw of its own (fold_in): the reset's splits of ``key`` stay what they were.
     u = jax.random.uniform(jax.random.fold_in(key, 1))  # () in [0, 1)
     cut = (nxt.t > params.cut_after) & ~nxt.terminated & (u < params.cut_prob)
     truncated = nxt.truncated | cut

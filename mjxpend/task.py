@@ -74,7 +74,7 @@ class EnvConfig:
         metadata={
             "help": "past its first --criterion-steps, a training episode is cut (truncated, "
             "bootstrapped) at random, after this many more steps on average, so fresh "
-            "starts recur (docs/learning.md, 'Random cuts'); 0: only --max-steps cuts"
+            "starts recur (docs/learning.md, 'Where the last 500-step misses are'); 0: off"
         },
     )
     settle_s: float = dataclasses.field(
