@@ -130,20 +130,24 @@ class TrainConfig:
         default=0,
     )
     select_every: int = _help(
-        "every this many chunks, run the greedy table on fresh episodes and keep the best "
-        "one as the run's policy (0 = the last table; docs/learning.md)",
-        default=0,
+        "every this many chunks, run the policy table on fresh episodes and keep the best "
+        "one as the run's policy: the averaged table can hold a minute at 2M transitions "
+        "and lose it by 3M (0 = the last table; docs/learning.md, 'Selection by default')",
+        default=20,
     )
-    select_episodes: int = _help("fresh episodes per selection evaluation", default=100)
+    select_episodes: int = _help(
+        "fresh episodes per selection evaluation (100 with --balance-seconds and "
+        "--select-seconds equal reuses the final test's program)",
+        default=20,
+    )
     select_seconds: float = _help(
-        "length of each selection episode [s] (0 = the paper's episode, --criterion-steps); "
-        "with --balance-seconds and 100 episodes it reuses the final test's program",
-        default=0.0,
+        "length of each selection episode [s] (0 = the paper's episode, --criterion-steps)",
+        default=60.0,
     )
     select_start_steps: int = _help(
         "selection scores tables only from this many env steps on (earlier ones still "
         "explore); the last table is always scored",
-        default=0,
+        default=2_000_000,
     )
     solved_window: int = _help("episodes in the solved criterion's window", default=50)
     solved_return: float = _help("mean return over the window that counts as solved", default=400.0)
@@ -337,11 +341,11 @@ def preset_config(name: str) -> TrainConfig:
 
     ``default`` is ``TrainConfig()``. ``paper`` is the paper's setup: Table 2's
     per-robot eps/alpha minimums, the one-step TD target of eq. 5 with one alpha for
-    every cell, 500-step training episodes, one table (its last state is the policy),
-    and a stop once the criterion holds (the eps/alpha decays of one table: every
-    transition updates it). ``randomized`` trains under ``--randomize`` with the best
-    model-error recipe measured: alpha floor 0.001, 8M transitions, gamma 0.995 and
-    ``--fill-visits 1000``.
+    every cell, 500-step training episodes, one table (its last state is the policy, no
+    selection), and a stop once the criterion holds (the eps/alpha decays of one table:
+    every transition updates it). ``randomized`` trains under ``--randomize`` with the
+    best model-error recipe measured: alpha floor 0.001, 8M transitions, gamma 0.995,
+    ``--fill-visits 1000`` and no selection.
     """
     if name == "default":
         return TrainConfig()
@@ -358,6 +362,7 @@ def preset_config(name: str) -> TrainConfig:
             eps_decay_steps=200_000,
             alpha_decay_steps=400_000,
             stop_when_solved=True,
+            select_every=0,
         )
     if name == "randomized":
         # Not the nominal default's alpha floor: at 0.0003 a randomized table held far
@@ -368,6 +373,7 @@ def preset_config(name: str) -> TrainConfig:
             total_steps=RANDOMIZED_TOTAL_STEPS,
             gamma=RANDOMIZED_GAMMA,
             fill_visits=RANDOMIZED_FILL_VISITS,
+            select_every=0,  # the recipe as measured: its last (averaged) table
         )
     raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
 

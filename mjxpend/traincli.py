@@ -33,8 +33,13 @@ from mjxpend.config import ConfigError, TrainConfig, validate
 
 # The balance the project aims for: 95 % of fresh 60 s episodes (docs/learning.md, "Balance").
 BALANCE_TARGET = 0.95
-# Long-horizon selection: lifted the worst measured seed to the target (docs/learning.md).
-SELECT_REMEDY = "--select-every 20 --select-seconds 60 --select-start-steps 2000000"
+_DEFAULT = TrainConfig()
+# The default's selection on a minute, for a run that turned it off (docs/learning.md).
+SELECT_REMEDY = (
+    f"--select-every {_DEFAULT.select_every} --select-episodes {_DEFAULT.select_episodes} "
+    f"--select-seconds {_DEFAULT.select_seconds:g} "
+    f"--select-start-steps {_DEFAULT.select_start_steps}"
+)
 EXIT_INTERRUPTED = 130
 EXIT_IOERR = 74
 
@@ -83,7 +88,7 @@ def print_summary(config: TrainConfig, summary: dict[str, Any]) -> None:
         if summary["balance_success_rate"] < BALANCE_TARGET:
             remedy = "try another --seed"
             if not config.select_every:
-                remedy += f", or select on a minute ({SELECT_REMEDY}; about twice the time)"
+                remedy += f", or select on a minute as the default does ({SELECT_REMEDY})"
             print(
                 f"balance below {BALANCE_TARGET:.2f}: {remedy} (docs/learning.md, Balance: "
                 "a larger --total-steps or --tables did not lift the worst seeds)"

@@ -182,6 +182,7 @@ def test_paper_preset_fields() -> None:
     assert (paper.eps_min, paper.alpha_min) == (None, None)
     assert (paper.n_step, paper.tables, paper.env.max_steps) == (1, 1, PAPER_EPISODE_STEPS)
     assert paper.stop_when_solved and not paper.count_alpha
+    assert paper.select_every == 0 < TrainConfig().select_every  # its last table, as in the paper
     # The layout its README numbers were measured with, not the default's finer x bins.
     assert paper.bins == PAPER_PRESET_BINS != TrainConfig().bins
     parser = cli.build_parser("train.py", "test")
@@ -202,6 +203,7 @@ def test_randomized_preset_fields() -> None:
     assert robust.env.randomize and not default.env.randomize
     assert robust.alpha_min == 0.001 > default.alpha_min
     assert (robust.total_steps, robust.gamma, robust.fill_visits) == (8_000_000, 0.995, 1000)
+    assert robust.select_every == 0  # the recipe as measured, without selection
     # Everything else is the default's: the same layout, tables and episodes.
     assert (robust.bins, robust.tables, robust.env.max_steps) == (
         default.bins,
@@ -299,14 +301,14 @@ def test_chunk_average_is_the_policy(tiny_trainer: SimpleNamespace) -> None:
 
 @pytest.mark.parametrize("rate", [0.94, 0.95])
 def test_summary_hint_below_the_balance_target_names_the_measured_remedy(rate, capsys) -> None:
-    """Below the 0.95 balance target train.py points to another --seed or 60 s selection."""
+    """Below the 0.95 balance target: another --seed, or the default's selection if off."""
     summary = dict(
         robot="model2", seed=4, solved=True, solved_at_episode=4732, episodes=6784,
         env_steps=4_006_400, wall_s=100.0, compile_s=4.0, train_s=70.0, sps=57_000.0,
         greedy_success_rate=0.97, greedy_episodes=100, balance_success_rate=rate,
         balance_seconds=60.0, balance_median_s=60.0,
     )  # fmt: skip
-    traincli.print_summary(TrainConfig(), summary)
+    traincli.print_summary(TrainConfig(select_every=0), summary)
     out = capsys.readouterr().out
     assert f"balance: {rate:.2f} of 100 fresh 60 s episodes" in out
     hinted = "try another --seed" in out
@@ -315,6 +317,20 @@ def test_summary_hint_below_the_balance_target_names_the_measured_remedy(rate, c
     # A run that already selected is pointed to another seed only.
     selecting = dict(summary, selection_score=0.9, selected_env_step=2_048_000)
     selecting.update(greedy_success_rate_last_table=0.9)
-    traincli.print_summary(TrainConfig(select_every=20), selecting)
+    traincli.print_summary(TrainConfig(), selecting)
     out = capsys.readouterr().out
     assert ("try another --seed" in out) == hinted and traincli.SELECT_REMEDY not in out, out
+
+
+def test_the_default_selects_on_a_minute_and_the_remedy_restores_it() -> None:
+    """The default selects on 60 s episodes from 2M steps on; the hint's flags are exactly it."""
+    default = TrainConfig()
+    assert default.select_every > 0 and default.select_seconds == default.balance_seconds == 60
+    assert 0 < default.select_start_steps < default.total_steps
+    parser = cli.build_parser("train.py", "test")
+    off = cli.config_from_args(parser.parse_args(["--select-every", "0"]))
+    assert off.select_every == 0
+    back = cli.config_from_args(
+        parser.parse_args(["--select-every", "0", *traincli.SELECT_REMEDY.split()])
+    )
+    assert back == default
