@@ -133,7 +133,7 @@ class TrainConfig:
         "every this many chunks, run the policy table on fresh episodes and keep the best "
         "one as the run's policy: the averaged table can hold a minute at 2M transitions "
         "and lose it by 3M (0 = the last table; docs/learning.md, 'Selection by default')",
-        default=20,
+        default=40,
     )
     select_episodes: int = _help(
         "fresh episodes per selection evaluation (100 with --balance-seconds and "
