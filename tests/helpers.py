@@ -54,6 +54,10 @@ def tiny_config(ckpt_dir: Path, **kw) -> TrainConfig:
         eps_decay_steps=2_000,
         alpha_decay_steps=4_000,
         select_every=0,  # selection compiles an evaluation; the tests that need it opt in
+        # ... and then score every chunk on the paper's 500 steps, not 60 s from 2M on.
+        select_episodes=100,
+        select_seconds=0.0,
+        select_start_steps=0,
         balance_seconds=0.5,  # the final balance test: 100 steps, not a minute
         ckpt_dir=str(ckpt_dir),
     )
@@ -66,6 +70,7 @@ def tiny_flags(ckpt_dir: Path, total_steps: int = 800) -> list[str]:
     return [
         "--robot", "model1", "--num-envs", str(SMALL), "--chunk-iters", "25", "--ckpt-every", "2",
         "--eps-decay-steps", "2000", "--alpha-decay-steps", "4000", "--select-every", "0",
+        "--select-episodes", "100", "--select-seconds", "0", "--select-start-steps", "0",
         "--balance-seconds", "0.5", "--total-steps", str(total_steps),
         "--ckpt-dir", str(ckpt_dir),
     ]  # fmt: skip
