@@ -203,30 +203,45 @@ def greedy_success(config: TrainConfig, max_steps: int, q: jax.Array, evaluate: 
     return greedy_summary(np.asarray(evaluate(q, eval_key(config.seed))), max_steps)
 
 
+def final_batch(config: TrainConfig, control_dt: float, episodes: int) -> int:
+    """Episodes per call of the final test: selection's own program where its shape fits.
+
+    Selection (20 episodes of a minute by default) and the final test (100 of a minute)
+    share one compiled program, called ``episodes // batch`` times: a compile of the
+    greedy rollout costs more than the calls it would save.
+    """
+    fits = (
+        config.select_every
+        and selection_steps(config, control_dt) == final_horizon(config, control_dt)
+        and episodes % config.select_episodes == 0
+    )
+    return config.select_episodes if fits else episodes
+
+
 def final_evaluation(
-    config: TrainConfig, params: Any, tables: list[jax.Array], evaluate: GreedyEval
-) -> list[dict[str, Any]]:
-    """Each policy table on the same fresh training starts (never selection's); one compile.
+    config: TrainConfig, params: Any, table: jax.Array, evaluate: GreedyEval, calls: int
+) -> dict[str, Any]:
+    """The policy table on fresh training starts (never selection's): ``calls`` batches.
 
     ``evaluate`` is one rollout of ``final_horizon`` steps (``make_greedy_eval``); it
     serves the paper's episode and the balance test: a greedy episode has no randomness
     after its start, so surviving the first 500 steps of a longer one is surviving a
-    500-step episode.
+    500-step episode. Batch ``i`` starts from ``fold_in(eval_key(seed), i)``.
     """
     control_dt = float(params.control_dt)
     balance = balance_steps(config, control_dt)
-    results = []
-    for q in tables:
-        length = np.asarray(evaluate(q, eval_key(config.seed)))  # (E,) steps survived
-        out = greedy_summary(np.minimum(length, config.criterion_steps), config.criterion_steps)
-        if balance:
-            out.update(
-                balance_seconds=config.balance_seconds,
-                balance_success_rate=float(success_rate(length, balance)),
-                balance_median_s=float(np.median(np.minimum(length, balance)) * control_dt),
-            )
-        results.append(out)
-    return results
+    key = eval_key(config.seed)
+    length = np.concatenate(
+        [np.asarray(evaluate(table, jax.random.fold_in(key, i))) for i in range(calls)]
+    )  # (calls * E,) steps survived
+    out = greedy_summary(np.minimum(length, config.criterion_steps), config.criterion_steps)
+    if balance:
+        out.update(
+            balance_seconds=config.balance_seconds,
+            balance_success_rate=float(success_rate(length, balance)),
+            balance_median_s=float(np.median(np.minimum(length, balance)) * control_dt),
+        )
+    return out
 
 
 def select_best(
@@ -266,6 +281,7 @@ class Progress:
     train_s: float = 0.0
     select_s: float = 0.0
     solved_wall: float | None = None
+    last_score: float | None = None  # the selection score of the last chunk's table
     interrupted: int | None = None  # the signal that stopped the run
 
 
@@ -416,7 +432,7 @@ def train_chunks(
                     print("selection: compiling the greedy evaluation", file=sys.stderr, flush=True)
                     scored_yet = True
                 t_select = time.perf_counter()
-                ts, record["selection_score"] = select_best(
+                ts, prog.last_score = select_best(
                     ts,
                     select_eval,
                     config.seed,
@@ -425,6 +441,7 @@ def train_chunks(
                     table=read_table(config, ts, policy_table(config, ts)),
                 )
                 prog.select_s += time.perf_counter() - t_select
+                record["selection_score"] = prog.last_score
             metrics.append(out / "metrics.jsonl", record)
             bar.update(config.chunk_iters * config.num_envs)
             bar.set_postfix(
@@ -479,6 +496,7 @@ def summarize_run(
     if config.select_every:
         summary["selection_score"] = float(ts.best_score)
         summary["selected_env_step"] = int(ts.best_env_step)
+        summary["selection_score_last_table"] = prog.last_score
     return summary
 
 
@@ -547,7 +565,7 @@ def _run_locked(
 
     @functools.cache
     def greedy_eval(episodes: int, steps: int) -> GreedyEval:
-        # One program per shape: a 60 s selection of 100 episodes is the final test's.
+        # One program per shape: selection's serves the final test too (final_batch).
         return make_greedy_eval(config, params, episodes, steps, programs.mesh)
 
     select_steps = selection_steps(config, control_dt)
@@ -564,8 +582,9 @@ def _run_locked(
     summary["devices"] = programs.shards
     if final_eval and prog.interrupted is None:
         try:
-            final = greedy_eval(final_eval, final_horizon(config, control_dt))
-            summary.update(_final_scores(config, params, ts, final))
+            batch = final_batch(config, control_dt, final_eval)
+            final = greedy_eval(batch, final_horizon(config, control_dt))
+            summary.update(_final_scores(config, params, ts, final, final_eval // batch))
         except StoppedBySignalError as err:  # the checkpoint is saved: skip only the evaluation
             summary["interrupted"] = signal.Signals(err.signum).name
             print(f"\n{err}: final evaluation skipped", file=sys.stderr, flush=True)
@@ -580,18 +599,19 @@ def read_table(config: TrainConfig, ts: TrainState, q: jax.Array) -> np.ndarray:
     return read_policy(config, np.asarray(q), visits)
 
 
-def _final_scores(config: TrainConfig, params: Any, ts: TrainState, evaluate: GreedyEval) -> dict:
-    """The run's policy (and, with selection, its last table) on the final fresh episodes."""
+def _final_scores(
+    config: TrainConfig, params: Any, ts: TrainState, evaluate: GreedyEval, calls: int
+) -> dict:
+    """The run's policy table (with selection: the selected one) on the final episodes.
+
+    The last table is not played again: its selection score (``selection_score_last_table``)
+    is in the summary, and ``eval.py DIR --table last`` plays it on any episodes.
+    """
     t_eval = time.perf_counter()
     if config.select_every:  # the selected table was read (``read_table``) when scored
-        tables = [np.asarray(ts.best_q), read_table(config, ts, ts.q)]
+        table = np.asarray(ts.best_q)
     else:
-        tables = [read_table(config, ts, policy_table(config, ts))]
-    out, *last = final_evaluation(config, params, tables, evaluate)
-    if last:
-        (last_table,) = last
-        out["greedy_success_rate_last_table"] = last_table["greedy_success_rate"]
-        if "balance_success_rate" in last_table:
-            out["balance_success_rate_last_table"] = last_table["balance_success_rate"]
+        table = read_table(config, ts, policy_table(config, ts))
+    out = final_evaluation(config, params, table, evaluate, calls)
     out["final_eval_s"] = time.perf_counter() - t_eval
     return out

@@ -72,12 +72,14 @@ def print_summary(config: TrainConfig, summary: dict[str, Any]) -> None:
             f"greedy success {summary['greedy_success_rate']:.2f} over "
             f"{summary['greedy_episodes']} fresh episodes"
         )
-        if "greedy_success_rate_last_table" in summary:
+        if "selection_score" in summary:
             line += (
                 f": the selected table (env step {summary['selected_env_step']:,}, selection "
-                f"score {summary['selection_score']:.2f}); the last table "
-                f"{summary['greedy_success_rate_last_table']:.2f}"
+                f"score {summary['selection_score']:.2f})"
             )
+            last = summary.get("selection_score_last_table")
+            if last is not None:
+                line += f"; the last table's selection score {last:.2f}"
         print(line)
     if "balance_success_rate" in summary:
         print(

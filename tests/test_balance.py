@@ -316,10 +316,11 @@ def test_summary_hint_below_the_balance_target_names_the_measured_remedy(rate, c
     assert (traincli.SELECT_REMEDY in out) == hinted, out
     # A run that already selected is pointed to another seed only.
     selecting = dict(summary, selection_score=0.9, selected_env_step=2_048_000)
-    selecting.update(greedy_success_rate_last_table=0.9)
+    selecting.update(selection_score_last_table=0.85)
     traincli.print_summary(TrainConfig(), selecting)
     out = capsys.readouterr().out
     assert ("try another --seed" in out) == hinted and traincli.SELECT_REMEDY not in out, out
+    assert "the last table's selection score 0.85" in out, out
 
 
 def test_the_default_selects_on_a_minute_and_the_remedy_restores_it() -> None:

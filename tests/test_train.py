@@ -76,7 +76,7 @@ def test_cli_smoke_writes_outputs(tmp_path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     for key in ("robot", "seed", "solved", "solved_at_episode", "episodes", "env_steps",
                 "wall_s", "compile_s", "sps", "greedy_success_rate", "selection_score",
-                "greedy_success_rate_last_table", "balance_success_rate", "balance_seconds",
+                "selection_score_last_table", "balance_success_rate", "balance_seconds",
                 "balance_median_s"):  # fmt: skip
         assert key in summary
     # Chunks 2 and 4 (the last) are scored; a tie goes to the newer table.
@@ -272,6 +272,7 @@ def test_run_selects_the_best_evaluated_table(tmp_path, monkeypatch) -> None:
     scores = [r["selection_score"] for r in records]
     assert len(scores) == 3
     assert summary["selection_score"] == max(scores)
+    assert summary["selection_score_last_table"] == scores[-1]
     best = max(i for i, s in enumerate(scores) if s == max(scores))
     assert summary["selected_env_step"] == records[best]["env_steps"]
     _, flat, _, _ = checkpoint.load(tmp_path)
@@ -317,6 +318,42 @@ def test_selection_waits_for_its_start_and_plays_its_own_horizon(tmp_path, monke
     assert steps == config.criterion_steps
     assert set(horizons) == {steps} and built == [(100, steps)]
     assert summary["greedy_episodes"] == 100 and "balance_success_rate" in summary
+
+
+def test_the_final_test_calls_selections_program_in_batches(tmp_path, monkeypatch) -> None:
+    """Selection of 20 minute-long episodes and the final test of 100 share one program:
+    the final test is five calls of it, each from its own fresh starts."""
+    built: list[tuple[int, int]] = []
+    starts: list[np.ndarray] = []
+
+    def counting_eval(config, params, episodes, steps=None, mesh=None):
+        built.append((episodes, steps))
+        inner = real_make(config, params, episodes, steps, mesh)
+
+        def evaluate_(q, key):
+            starts.append(np.asarray(jax.random.key_data(key)))
+            return inner(q, key)
+
+        return evaluate_
+
+    real_make = run_module.make_greedy_eval
+    monkeypatch.setattr(evaluate, "episode", _fake_episode)
+    monkeypatch.setattr(run_module, "make_greedy_eval", counting_eval)
+    config = tiny_config(
+        tmp_path, select_every=1, select_episodes=20, select_seconds=2.5, total_steps=8 * 25
+    )
+    steps = round(2.5 / float(make_params(config.env).control_dt))  # the paper's episode
+    assert run_module.final_horizon(config, float(make_params(config.env).control_dt)) == steps
+    summary = run(config)
+    assert built == [(20, steps)]
+    assert summary["greedy_episodes"] == 100 and "balance_success_rate" in summary
+    finals = starts[1:]  # the one selection (the last chunk), then the final test
+    assert len(finals) == 5 and len({f.tobytes() for f in finals}) == 5
+    # Too few final episodes for whole batches: the final test gets its own program.
+    built.clear()
+    run(tiny_config(tmp_path / "b", select_every=1, select_episodes=20, select_seconds=2.5,
+                    total_steps=8 * 25), final_eval=30)  # fmt: skip
+    assert built == [(20, steps), (30, steps)]
 
 
 def test_q_init_defaults_to_the_largest_return() -> None:
