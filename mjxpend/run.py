@@ -36,6 +36,12 @@ from mjxpend.trainer import Hyper, TrainState, hyper_from_config, make_train, po
 
 # Selection evaluations draw their own starts: the final evaluation stays independent.
 SELECT_SEED_OFFSET = 20_011
+# XLA:CPU's elemental emitters for the run's greedy scoring (selection, final test): in
+# a 20 x 60 s rollout they compiled ~2 s faster and ran ~10 % faster than the default
+# fusion emitters (docs/learning.md, "The 90 s target met"). Training keeps the
+# default code generation: under these options a sharded chunk rounds apart from one
+# device's (docs/physics.md, "XLA flags"), and scoring learns nothing.
+SCORING_CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
 class StoppedBySignalError(BaseException):
@@ -163,11 +169,15 @@ def make_greedy_eval(
 
     The horizon is ``steps``, by default the paper's episode (``criterion_steps``). With
     a ``mesh`` whose size divides ``episodes`` the episodes are split over its devices.
+    On the CPU it compiles with ``SCORING_CPU_OPTIONS``.
     """
     horizon = config.criterion_steps if steps is None else steps
+    options = SCORING_CPU_OPTIONS if jax.default_backend() == "cpu" else None
     if mesh is not None and episodes % mesh.devices.size == 0:
-        return jax.jit(greedy_lengths_sharded(config, params, episodes, horizon, mesh))
-    return jax.jit(greedy_lengths(config, params, episodes, horizon))
+        fn = greedy_lengths_sharded(config, params, episodes, horizon, mesh)
+    else:
+        fn = greedy_lengths(config, params, episodes, horizon)
+    return jax.jit(fn, compiler_options=options)
 
 
 def balance_steps(config: TrainConfig, control_dt: float) -> int:
