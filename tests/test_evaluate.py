@@ -111,6 +111,15 @@ def test_run_sweep_and_eval_roll_out_through_one_episode(monkeypatch: pytest.Mon
     assert evaluate.summarize(res, control_dt=0.005)["success_rate"] == 1.0
 
 
+def test_scoring_compile_options_exist_in_this_jaxlib() -> None:
+    """The run's scoring options name a real XLA:CPU option (a renamed one fails to compile)."""
+    assert run.SCORING_CPU_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
+    scored = jax.jit(lambda x: 2.0 * x, compiler_options=run.SCORING_CPU_OPTIONS)
+    assert float(scored(jnp.float32(1.5))) == 3.0
+    with pytest.raises(Exception, match="No such compile option"):
+        jax.jit(lambda x: x, compiler_options={"xla_cpu_no_such_option": False})(1.0)
+
+
 @pytest.mark.timeout(MJX_TIMEOUT_S)
 def test_horizon_is_independent_of_max_steps(params1: EnvParams) -> None:
     """An explicit horizon outlasts ``max_steps``, and the start range can be overridden."""
