@@ -10,6 +10,10 @@ Several processes (one CPU device each) join with ``jax.distributed`` over gloo:
 
     python -m mjxpend.distributed --coordinator 127.0.0.1:12355 --num-processes 2 \\
         --process-id 0 --robot model2 --num-envs 512 --total-steps 200000
+
+Its command line trains ``--total-steps`` and prints (and with ``--out`` writes) the
+last table: selection, the final test and checkpoints are ``train.py``'s, and their
+flags, accepted because every config field is a flag, change nothing here.
 """
 
 from __future__ import annotations
@@ -253,6 +257,12 @@ def main(argv: list[str] | None = None) -> int:
     if config.num_envs % len(devices):
         fail(f"--num-envs {config.num_envs} must be divisible by {len(devices)} devices")
     mesh = Mesh(np.array(devices), (AXIS,))
+    if jax.process_index() == 0 and config.select_every:
+        print(
+            "mjxpend.distributed: no selection or final test (train.py's); "
+            "training the last table only",
+            file=sys.stderr,
+        )
     result = train_sharded(config, mesh)
     if jax.process_index() == 0:
         summary = {k: v for k, v in result.items() if k != "q"}

@@ -2,7 +2,9 @@
 
 Each run has its own Q-table, environments and RNG; the env params are shared. The
 whole grid advances one chunk at a time with ``vmap(chunk)``, so a 4 x 5 sweep costs
-one compilation instead of twenty.
+one compilation instead of twenty. A run's score is its policy table as trained (the
+chunk average by default, ``trainer.policy_table``) on 100 of the paper's 500-step
+episodes: a sweep does not select a best table.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ from mjxpend import checkpoint
 from mjxpend.checkpoint import prepare_dir
 from mjxpend.config import ConfigError, TrainConfig, validate
 from mjxpend.evaluate import FINAL_EVAL_EPISODES, eval_key, greedy_lengths, success_rate
-from mjxpend.trainer import Hyper, TrainState, make_train
+from mjxpend.policy import read_policy
+from mjxpend.trainer import Hyper, TrainState, make_train, policy_table
 
 SWEEPABLE: tuple[str, ...] = ("eps_min", "alpha_min", "gamma")
 # Sweeps whose train states would exceed this are refused (24 GiB machines).
@@ -88,6 +91,12 @@ def run_sweep(config: TrainConfig, grid: dict[str, list[float]], seeds: int) -> 
 
 
 def _train_grid(config: TrainConfig, runs: list[dict], out: Path) -> list[dict]:
+    if config.select_every:
+        print(
+            "sweep: no best-table selection (a single run's --select-every); each run's "
+            "policy table as trained is scored on the paper's 500-step episodes",
+            file=sys.stderr,
+        )
     trainer = make_train(config)
     per_run = state_bytes(config, trainer)
     total = per_run * len(runs)
@@ -123,7 +132,9 @@ def _train_grid(config: TrainConfig, runs: list[dict], out: Path) -> list[dict]:
             break
     bar.close()
     train_s = time.perf_counter() - t_train
-    success = greedy_success_batch(config, trainer.params, ts.q, FINAL_EVAL_EPISODES)
+    success = greedy_success_batch(
+        config, trainer.params, policy_tables(config, ts), FINAL_EVAL_EPISODES
+    )
     results = []
     for i, r in enumerate(runs):
         results.append(
@@ -142,6 +153,18 @@ def _train_grid(config: TrainConfig, runs: list[dict], out: Path) -> list[dict]:
     (out / "sweep.md").write_text(markdown_table(results))
     print(f"sweep: compile {compile_s:.1f}s, train {train_s:.1f}s", file=sys.stderr)
     return results
+
+
+def policy_tables(config: TrainConfig, ts: TrainState) -> np.ndarray:
+    """(R, K * S, 2) each run's policy table as ``train.py`` reads it (no selection)."""
+    tables = np.asarray(policy_table(config, ts))  # (R, K * S, 2)
+    visits = np.asarray(ts.visits) if config.fill_visits else None  # (R, K * S, 2)
+    return np.stack(
+        [
+            read_policy(config, t, None if visits is None else visits[i])
+            for i, t in enumerate(tables)
+        ]
+    )
 
 
 def greedy_success_batch(

@@ -13,9 +13,15 @@ from helpers import MJX_TIMEOUT_S, tiny_config
 from mjxpend import sweep
 from mjxpend.config import ConfigError, TrainConfig
 from mjxpend.task import EnvConfig
-from mjxpend.trainer import Hyper, hyper_from_config
+from mjxpend.trainer import Hyper, TrainState, hyper_from_config
 
 pytestmark = pytest.mark.timeout(MJX_TIMEOUT_S)
+# TrainState fields a sweep's scoring never reads.
+PLACEHOLDERS = (
+    "env_state", "key", "iteration", "env_steps", "episodes", "recent", "solved",
+    "solved_at_episode", "solved_at_step", "physics_faults", "best_q", "best_score",
+    "best_env_step",
+)  # fmt: skip
 
 
 def test_vmapped_runs_equal_separate_runs(tiny_trainer) -> None:
@@ -59,6 +65,31 @@ def test_run_sweep_writes_results(tmp_path) -> None:
         assert key in saved[0]
     assert {r["seed"] for r in saved} == {0, 1}
     assert "| 0.1 |" in (tmp_path / "sweep.md").read_text()
+
+
+def test_sweep_scores_each_runs_policy_table(tmp_path) -> None:
+    """A sweep scores what train.py's run would use: the chunk average, not the last q;
+    the last q with --average-chunks 0; rare cells filled with --fill-visits."""
+    config = tiny_config(tmp_path)  # tiny_config averages chunks
+    assert config.average_chunks > 0
+    last = np.zeros((2, config.table_rows, 2), np.float32)  # (R, K * S, 2) for 2 runs
+    average = np.tile(np.float32([1.0, 2.0]), (2, config.table_rows, 1))  # action 1 everywhere
+    visits = np.full(last.shape, 1000, np.int32)
+    ts = TrainState(q=last, avg_q=average, visits=visits, **dict.fromkeys(PLACEHOLDERS))
+    np.testing.assert_array_equal(sweep.policy_tables(config, ts), average)
+    no_average = tiny_config(tmp_path, average_chunks=0)
+    np.testing.assert_array_equal(sweep.policy_tables(no_average, ts), last)
+    # Run 1, cell 0 in every table: action 0, never visited; its neighbours say action 1.
+    rows = np.arange(config.tables) * config.n_states  # cell 0 of each table
+    odd = average.copy()
+    odd[1, rows] = (5.0, 0.0)
+    rare = visits.copy()
+    rare[1, rows] = 0
+    fill = tiny_config(tmp_path, fill_visits=100)
+    filled = sweep.policy_tables(fill, ts.replace(avg_q=odd, visits=rare))
+    assert (filled[1, rows, 1] > filled[1, rows, 0]).all()  # re-voted to its neighbours'
+    np.testing.assert_array_equal(filled[0], odd[0])  # run 0 has no rare cell
+    np.testing.assert_array_equal(sweep.policy_tables(config, ts.replace(avg_q=odd)), odd)
 
 
 def test_sweep_grammar_and_memory_refusal(tmp_path, monkeypatch) -> None:
