@@ -79,6 +79,11 @@ class TrainConfig:
         "final alpha ('paper': the paper's value for the robot)", default=0.0003
     )
     gamma: float = _help("discount factor", default=0.99)
+    eps_spread: float = _help(
+        "each table's envs explore at floors spread evenly from --eps-min down to "
+        "(1 - S) * --eps-min (0: every env at --eps-min; docs/learning.md)",
+        default=0.0,
+    )
     eps_decay_steps: int = _help(
         "transitions (all tables) over which epsilon decays 1 -> eps-min", default=800_000
     )
@@ -237,6 +242,10 @@ def validate(config: TrainConfig) -> TrainConfig:
         (config.keep_checkpoints > 0, "--keep-checkpoints must be positive"),
         (0.0 <= config.gamma < 1.0, f"--gamma must be in [0, 1), got {config.gamma}"),
         (config.eps_decay_steps > 0, "--eps-decay-steps must be positive"),
+        (
+            0.0 <= config.eps_spread <= 1.0,
+            f"--eps-spread must be in [0, 1], got {config.eps_spread}",
+        ),
         (config.alpha_decay_steps > 0, "--alpha-decay-steps must be positive"),
         (
             config.batch_update in BATCH_UPDATES,

@@ -142,6 +142,17 @@ def tables_per_shard(config: TrainConfig, num_shards: int) -> bool:
     return num_shards > 1 and config.tables % num_shards == 0
 
 
+def eps_floor_scales(config: TrainConfig) -> jax.Array:
+    """(B,) each env's factor on the ε floor (``--eps-spread``); all ones without it.
+
+    Spread within each table's envs, so every table learns from the same mix: env e's
+    floor falls evenly from eps_min (its table's first env) to (1 - spread) * eps_min.
+    """
+    per_table = config.num_envs // config.tables
+    rank = (jnp.arange(config.num_envs) % per_table) / max(per_table - 1, 1)  # (B,) in [0, 1]
+    return 1.0 - config.eps_spread * rank  # (B,)
+
+
 def policy_table(config: TrainConfig, ts: TrainState) -> jax.Array:
     """The run's policy table before selection: the chunk average, or the last table."""
     return ts.avg_q if config.average_chunks else ts.q
@@ -291,6 +302,7 @@ def make_train(
     # Env e learns into table e // (B / tables): its cells start at that table's first row.
     envs_per_table = n_envs // config.tables
     table_offset = (jnp.arange(n_envs) // envs_per_table) * config.n_states  # (B,)
+    eps_scale = eps_floor_scales(config)  # (B,)
 
     def local(x: jax.Array) -> jax.Array:
         """This shard's slice of a per-env array built for the whole batch."""
@@ -344,11 +356,15 @@ def make_train(
 
     def iteration(ts: TrainState, hyper: Hyper) -> tuple[TrainState, StepLog]:
         key, k_act = jax.random.split(ts.key)
-        eps = epsilon_fn(ts.env_steps, hyper)
+        eps = epsilon_fn(ts.env_steps, hyper)  # () the schedule at the eps_min floor
         alpha = alpha_fn(ts.env_steps, hyper)
         s = batch_cells(envlib.policy_obs(ts.env_state))  # (B,) what the policy sees
-        actions = jax.vmap(select_action, in_axes=(0, 0, None))(
-            local(jax.random.split(k_act, n_envs)), ts.q[s], eps
+        env_eps, eps_axis = eps, None  # one epsilon for every env
+        if config.eps_spread:
+            floors = hyper.replace(eps_min=hyper.eps_min * local(eps_scale))  # (B_local,)
+            env_eps, eps_axis = epsilon_fn(ts.env_steps, floors), 0  # (B_local,)
+        actions = jax.vmap(select_action, in_axes=(0, 0, eps_axis))(
+            local(jax.random.split(k_act, n_envs)), ts.q[s], env_eps
         )  # (B,)
         nxt = env_step(ts.env_state, actions, env_params())
         s_next = batch_cells(envlib.policy_final_obs(nxt))  # (B,) pre-reset next state

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjxpend.config import TrainConfig
+from mjxpend import trainer
+from mjxpend.config import ConfigError, TrainConfig, validate
 from mjxpend.qlearning import (
     cell_centres,
     discretize,
@@ -192,6 +193,27 @@ def test_schedules_reach_their_floor() -> None:
         assert float(alpha(jnp.int32(10_000), hyper)) == pytest.approx(config.alpha_final)
         mid = float(epsilon(jnp.int32(50), hyper))
         assert config.eps_final < mid < 1.0
+
+
+def test_eps_spread_floors_fall_evenly_within_each_table() -> None:
+    """--eps-spread: every table's envs share one mix of ε floors, eps_min down to
+    (1 - spread) * eps_min; without it every env explores at eps_min."""
+    config = TrainConfig(num_envs=8, tables=2, eps_spread=1.0)
+    scales = np.asarray(trainer.eps_floor_scales(config))
+    np.testing.assert_allclose(scales, [1, 2 / 3, 1 / 3, 0, 1, 2 / 3, 1 / 3, 0], atol=1e-6)
+    half = np.asarray(trainer.eps_floor_scales(TrainConfig(num_envs=8, tables=2, eps_spread=0.5)))
+    np.testing.assert_allclose(half[:4], [1, 5 / 6, 2 / 3, 0.5], atol=1e-6)
+    assert (np.asarray(trainer.eps_floor_scales(TrainConfig(num_envs=8, tables=2))) == 1).all()
+    # Late in training each env sits at its own floor; early on all start near 1.
+    epsilon, _ = schedules(config)
+    hyper = hyper_from_config(config)
+    floors = hyper.replace(eps_min=hyper.eps_min * jnp.asarray(scales))
+    late = np.asarray(epsilon(jnp.int32(10**8), floors))
+    np.testing.assert_allclose(late, config.eps_final * scales, atol=1e-6)
+    assert (np.asarray(epsilon(jnp.int32(0), floors)) == 1.0).all()
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ConfigError, match="--eps-spread"):
+            validate(TrainConfig(eps_spread=bad))
 
 
 def test_nstep_targets_hand_computed() -> None:
