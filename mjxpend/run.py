@@ -291,7 +291,7 @@ class Progress:
     train_s: float = 0.0
     select_s: float = 0.0
     solved_wall: float | None = None
-    last_score: float | None = None  # the selection score of the last chunk's table
+    last_score: float | None = None  # the newest scored table's (at the end: the last one)
     interrupted: int | None = None  # the signal that stopped the run
 
 
