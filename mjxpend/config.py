@@ -76,7 +76,7 @@ class TrainConfig:
         "final epsilon ('paper': the paper's value for the robot)", default=0.3
     )
     alpha_min: float | None = _help(
-        "final alpha ('paper': the paper's value for the robot)", default=0.0003
+        "final alpha ('paper': the paper's value for the robot)", default=0.0001
     )
     gamma: float = _help("discount factor", default=0.99)
     eps_spread: float = _help(
