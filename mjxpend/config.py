@@ -141,8 +141,8 @@ class TrainConfig:
         default=40,
     )
     select_episodes: int = _help(
-        "fresh episodes per selection evaluation (100 with --balance-seconds and "
-        "--select-seconds equal reuses the final test's program)",
+        "fresh episodes per selection evaluation (a divisor of the final test's 100, with "
+        "--select-seconds equal to --balance-seconds: the final test reuses its program)",
         default=20,
     )
     select_seconds: float = _help(

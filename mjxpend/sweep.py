@@ -158,13 +158,8 @@ def _train_grid(config: TrainConfig, runs: list[dict], out: Path) -> list[dict]:
 def policy_tables(config: TrainConfig, ts: TrainState) -> np.ndarray:
     """(R, K * S, 2) each run's policy table as ``train.py`` reads it (no selection)."""
     tables = np.asarray(policy_table(config, ts))  # (R, K * S, 2)
-    visits = np.asarray(ts.visits) if config.fill_visits else None  # (R, K * S, 2)
-    return np.stack(
-        [
-            read_policy(config, t, None if visits is None else visits[i])
-            for i, t in enumerate(tables)
-        ]
-    )
+    visits = np.asarray(ts.visits) if config.fill_visits else [None] * len(tables)
+    return np.stack([read_policy(config, t, v) for t, v in zip(tables, visits, strict=True)])
 
 
 def greedy_success_batch(
