@@ -575,27 +575,54 @@ class NativeTrainer:
 
     def targets(
         self, s: np.ndarray, actions: np.ndarray, tr: Transition, s_next: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(states, actions, TD targets, keep) (B,) this step learns, as ``batch_targets``."""
-        cfg = self.config
-        if self.history is None:
-            target = td_targets_np(
-                self.q,
-                tr.reward,
-                s_next,
-                tr.terminated,
-                cfg.gamma,
-                s,
-                actions,
-                operator=cfg.td_operator,
-                beta=cfg.al_beta,
-            )
-            return s, actions, target, ~tr.fault
+    ) -> tuple[np.ndarray, ...]:
+        """(states, actions, TD targets, keep) this step learns, as ``batch_targets``.
+
+        (B,) each; (2B,) with ``--mirror-updates``, the mirror twins after the batch
+        (``trainer.mirrored_targets``).
+        """
         h = self.history
-        new = (s, actions, tr.reward, tr.terminated, tr.terminated | tr.truncated, s_next, tr.fault)
-        for name, x in zip(h, new, strict=True):
-            h[name][:-1] = h[name][1:]  # drop the oldest, append the newest
-            h[name][-1] = x
+        if h is None:
+            batch = self._one_step(s, actions, tr, s_next)
+        else:
+            new = (s, actions, tr.reward, tr.terminated, tr.terminated | tr.truncated, s_next)
+            for name, x in zip(h, (*new, tr.fault), strict=True):
+                h[name][:-1] = h[name][1:]  # drop the oldest, append the newest
+                h[name][-1] = x
+            batch = self._window(h)
+        if not self.config.mirror_updates:
+            return batch
+        n = self.config.n_states
+
+        def mirror(rows: np.ndarray) -> np.ndarray:  # the mirror cell, in the same table
+            return rows - 2 * (rows % n) + (n - 1)
+
+        if h is None:
+            twin = self._one_step(mirror(s), 1 - actions, tr, mirror(s_next))
+        else:
+            seen = {"state": mirror(h["state"]), "next_state": mirror(h["next_state"])}
+            twin = self._window({**h, **seen, "action": 1 - h["action"]})
+        return tuple(np.concatenate([a, b]) for a, b in zip(batch, twin, strict=True))
+
+    def _one_step(
+        self, s: np.ndarray, actions: np.ndarray, tr: Transition, s_next: np.ndarray
+    ) -> tuple[np.ndarray, ...]:
+        cfg = self.config
+        target = td_targets_np(
+            self.q,
+            tr.reward,
+            s_next,
+            tr.terminated,
+            cfg.gamma,
+            s,
+            actions,
+            operator=cfg.td_operator,
+            beta=cfg.al_beta,
+        )
+        return s, actions, target, ~tr.fault
+
+    def _window(self, h: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
+        cfg = self.config
         target = nstep_targets_np(
             self.q, h["reward"], h["terminated"], h["done"], h["next_state"], cfg.gamma
         )
@@ -671,10 +698,11 @@ class NativeTrainer:
 
 
 class NativePeer(NativeTrainer):
-    """One native env, ``mj_step`` in the calling thread, one table, one-step TD."""
+    """One native env, ``mj_step`` in the calling thread, one table, one-step TD, one
+    update per transition (no ``--mirror-updates``)."""
 
     def __init__(self, config: TrainConfig, seed: int = 0) -> None:
-        one = dataclasses.replace(config, num_envs=1, tables=1, n_step=1)
+        one = dataclasses.replace(config, num_envs=1, tables=1, n_step=1, mirror_updates=False)
         super().__init__(one, physics="data", threads=1, seed=seed)
 
 

@@ -23,7 +23,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
-from mjxpend.policy import read_policy
+from mjxpend.policy import mirror_average, read_policy
 
 SUBDIR = "checkpoints"
 LOCK_NAME = ".lock"
@@ -315,6 +315,11 @@ def check_arrays(config: TrainConfig, flat: dict[str, np.ndarray], step: int) ->
         raise CheckpointError(f"checkpoint step {step} holds non-finite Q values")
 
 
+def has_selected(config: TrainConfig, flat: dict[str, np.ndarray]) -> bool:
+    """Whether the checkpoint holds a table selection kept (``--select-every``)."""
+    return config.select_every > 0 and "best_q" in flat and float(flat["best_score"]) >= 0
+
+
 def choose_table(
     config: TrainConfig, flat: dict[str, np.ndarray], which: str
 ) -> tuple[np.ndarray, str]:
@@ -322,18 +327,21 @@ def choose_table(
 
     ``selected`` is the run's policy: the table selection kept when selection ran, else
     the chunk average when the run averaged, else the last table. Tables are returned
-    as the policy reads them (``policy.read_policy``, ``--fill-visits``); the selected
-    one was read so when selection scored it.
+    as the policy reads them (``policy.read_policy``: ``--mirror``, ``--fill-visits``);
+    the selected one was read so when selection scored it (mirror-averaging it again
+    changes nothing, and brings a table selected without ``--mirror`` to it).
     """
-    selected = config.select_every > 0 and "best_q" in flat and float(flat["best_score"]) >= 0
+    selected = has_selected(config, flat)
     averaged = config.average_chunks > 0 and "avg_q" in flat
     if which == "selected" and selected:
         desc = (
             f"selected table (selection score {float(flat['best_score']):.2f} at env step "
             f"{int(flat['best_env_step']):,})"
         )
-        return flat["best_q"], desc
-    filled = f", cells under {config.fill_visits} visits filled" if config.fill_visits else ""
+        best = flat["best_q"]
+        return (mirror_average(best, config.n_states) if config.mirror else best), desc
+    filled = ", mirror-averaged" if config.mirror else ""
+    filled += f", cells under {config.fill_visits} visits filled" if config.fill_visits else ""
     if which in ("selected", "average") and averaged:
         desc = f"average of the tables over ~{config.average_chunks} chunks{filled}"
         return read_policy(config, flat["avg_q"], flat.get("visits")), desc

@@ -37,8 +37,12 @@ RESUMABLE_FIELDS: frozenset[str] = frozenset(
         "ckpt_every",
         "balance_seconds",
         "devices",
+        "mirror",  # read-time only: the trained arrays are the same either way
     }
 )
+# Fields a stored config may lack (written before they existed), and the values that
+# reproduce how those runs read their tables.
+STORED_BEFORE: dict[str, Any] = {"mirror": False}
 
 
 class ConfigError(ValueError):
@@ -127,6 +131,19 @@ class TrainConfig:
         "(about the last N chunks): it damps the sudden collapses of single tables "
         "(0 = the last table; docs/learning.md)",
         default=40,
+    )
+    mirror: bool = _help(
+        "the policy reads each cell as the mean of its own values and its mirror cell's, "
+        "(x, v, c, w) -> (-x, -v, -c, -w) with the action swapped: the task is symmetric "
+        "fore and aft, so what one side learned serves the other (off in the presets; "
+        "docs/learning.md, 'Mirror symmetry')",
+        default=True,
+    )
+    mirror_updates: bool = _help(
+        "every transition also updates its mirror cell with the other action (the task "
+        "is symmetric fore and aft, as --mirror reads it): twice the updates per step; "
+        "measured, not better than --mirror alone (docs/learning.md, 'Mirror symmetry')",
+        default=False,
     )
     fill_visits: int = _help(
         "the policy reads a cell visited fewer than N times in training (all tables, both "
@@ -352,9 +369,10 @@ def preset_config(name: str) -> TrainConfig:
     per-robot eps/alpha minimums, the one-step TD target of eq. 5 with one alpha for
     every cell, 500-step training episodes, one table (its last state is the policy, no
     selection), and a stop once the criterion holds (the eps/alpha decays of one table:
-    every transition updates it). ``randomized`` trains under ``--randomize`` with the
-    best model-error recipe measured: alpha floor 0.001, 8M transitions, gamma 0.995,
-    ``--fill-visits 1000`` and no selection.
+    every transition updates it), the table read as learned (no ``--mirror``).
+    ``randomized`` trains under ``--randomize`` with the best model-error recipe
+    measured: alpha floor 0.001, 8M transitions, gamma 0.995, ``--fill-visits 1000``,
+    no selection and no ``--mirror``.
     """
     if name == "default":
         return TrainConfig()
@@ -372,6 +390,7 @@ def preset_config(name: str) -> TrainConfig:
             alpha_decay_steps=400_000,
             stop_when_solved=True,
             select_every=0,
+            mirror=False,
         )
     if name == "randomized":
         # Not the nominal default's alpha floor: at 0.0003 a randomized table held far
@@ -383,6 +402,8 @@ def preset_config(name: str) -> TrainConfig:
             gamma=RANDOMIZED_GAMMA,
             fill_visits=RANDOMIZED_FILL_VISITS,
             select_every=0,  # the recipe as measured: its last (averaged) table
+            # As measured, too: each episode's sensor bias breaks the mirror symmetry.
+            mirror=False,
         )
     raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
 
@@ -443,7 +464,12 @@ def _from_dict(cls: type, data: Any, prefix: str = "") -> Any:
 
 
 def config_from_dict(data: Any) -> TrainConfig:
-    """Rebuild and validate a config from its JSON form; unknown/ill-typed fields fail."""
+    """Rebuild and validate a config from its JSON form; unknown/ill-typed fields fail.
+
+    A field of ``STORED_BEFORE`` the JSON lacks takes its value there, not the default.
+    """
+    if isinstance(data, dict):
+        data = {**{k: v for k, v in STORED_BEFORE.items() if k not in data}, **data}
     try:
         return validate(_from_dict(TrainConfig, data))
     except (TypeError, ValueError) as err:

@@ -9,6 +9,7 @@ User errors print one ``error: ...`` line and exit 2.
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 from pathlib import Path
@@ -66,6 +67,12 @@ def build_parser() -> Parser:
         type=int,
         help="read cells visited fewer than N times as their neighbours vote (train.py's "
         "--fill-visits; default: the run's own, 0 turns it off)",
+    )
+    p.add_argument(
+        "--mirror",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="read the table mirror-averaged (train.py's --mirror; default: the run's own)",
     )
     p.add_argument("--robot", choices=ROBOTS, help="robot for --controller lqr without DIR")
     p.add_argument("--json", type=Path, help="write eval.json here instead of the output dir")

@@ -65,6 +65,14 @@ def resolve(ns: Any) -> Target:
         checkpoint.check_arrays(config, flat, step)
         if ns.fill_visits is not None:  # a read-time choice: the trained arrays are the same
             config = dataclasses.replace(config, fill_visits=ns.fill_visits)
+        if ns.mirror is not None:
+            selected = checkpoint.has_selected(config, flat) and ns.table == "selected"
+            if selected and config.mirror and not ns.mirror:
+                raise ConfigError(
+                    "the selected table was stored mirror-averaged; --no-mirror reads only "
+                    "--table average or --table last"
+                )
+            config = dataclasses.replace(config, mirror=ns.mirror)
         q, table = checkpoint.choose_table(config, flat, ns.table)
         if ns.robot is not None and ns.robot != config.robot:
             raise ConfigError(

@@ -122,8 +122,35 @@ def _neighbour(a: np.ndarray, axis: int, shift: int) -> np.ndarray:
     return out
 
 
+def mirror_cells(a: np.ndarray, n_states: int) -> np.ndarray:
+    """(K * S, 2) ``a`` with every cell's row taken from its mirror cell, actions swapped.
+
+    The mirror of (x, v, c, w) is (-x, -v, -c, -w): bin i of a dimension of n bins over
+    a symmetric range maps to bin n - 1 - i, so in the row-major flat order cell s of a
+    table maps to S - 1 - s, and the forward action to the backward one.
+    """
+    tables = np.asarray(a).reshape(-1, n_states, 2)  # (K, S, 2)
+    return tables[:, ::-1, ::-1].reshape(-1, 2)
+
+
+def mirror_average(q: np.ndarray, n_states: int) -> np.ndarray:
+    """(K * S, 2) each table's values averaged with its mirror image's (``mirror_cells``).
+
+    The result is symmetric (its own mirror image), so applying it twice changes nothing.
+    """
+    q = np.asarray(q, np.float32)
+    return (q + mirror_cells(q, n_states)) / np.float32(2.0)
+
+
 def read_policy(config: TrainConfig, q: np.ndarray, visits: np.ndarray | None) -> np.ndarray:
-    """The table as the policy reads it: ``fill_rare_cells`` when ``--fill-visits`` asks."""
+    """The table as the policy reads it: ``--mirror`` averaging, then ``--fill-visits``.
+
+    Mirrored, a cell counts its mirror cell's visits as its own.
+    """
+    q = np.asarray(q)
+    if config.mirror:
+        q = mirror_average(q, config.n_states)
+        visits = None if visits is None else visits + mirror_cells(visits, config.n_states)
     if not config.fill_visits or visits is None:
-        return np.asarray(q)
+        return q
     return fill_rare_cells(q, visits, tuple(config.bins), config.fill_visits)

@@ -7,12 +7,14 @@ import dataclasses
 import functools
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh
@@ -178,6 +180,42 @@ def make_greedy_eval(
     else:
         fn = greedy_lengths(config, params, episodes, horizon)
     return jax.jit(fn, compiler_options=options)
+
+
+class CompiledAside:
+    """A greedy evaluation compiled on a worker thread; a call waits for the compile.
+
+    The run starts it before it compiles the training chunk: XLA compiles one program
+    mostly on one core, so on two cores the two compiles overlap (docs/learning.md,
+    "The scoring program compiles beside the chunk"). A compile error is raised by the
+    first call; a ``fn`` that is not jitted (no ``lower``) is called as it is.
+    """
+
+    def __init__(self, fn: GreedyEval, config: TrainConfig) -> None:
+        table = jax.ShapeDtypeStruct((config.table_rows, 2), jnp.float32)  # (K * S, 2)
+        self._compiled: Callable[[Any, jax.Array], jax.Array] = fn
+        self._error: BaseException | None = None
+        lower = getattr(fn, "lower", None)
+
+        def compile_() -> None:
+            try:
+                self._compiled = lower(table, jax.random.key(0)).compile()
+            except Exception as err:  # re-raised on the calling thread
+                self._error = err
+
+        # Not a daemon: a run stopped meanwhile exits once the compile returns (XLA
+        # cannot be interrupted), never with a thread inside XLA at shutdown.
+        self._thread = threading.Thread(target=compile_, name="compile-eval")
+        if lower is not None:
+            self._thread.start()
+
+    def __call__(self, q: Any, key: jax.Array) -> jax.Array:
+        """Episode lengths (E,) of the greedy table ``q`` (K * S, 2) from ``key``'s starts."""
+        if self._thread.ident is not None:  # started
+            self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._compiled(np.asarray(q, np.float32), key)
 
 
 def balance_steps(config: TrainConfig, control_dt: float) -> int:
@@ -392,7 +430,7 @@ def train_chunks(
     ts: TrainState,
     chunk_fn: Callable[[TrainState, Any], tuple[TrainState, Any]],
     hyper: Any,
-    select_eval: GreedyEval,
+    select_eval: GreedyEval | None,
     select_steps: int,
     mngr: ocp.CheckpointManager,
     out: Path,
@@ -402,7 +440,8 @@ def train_chunks(
 ) -> tuple[TrainState, Progress]:
     """Run the remaining chunks: select, log and checkpoint; stop on solved or a signal.
 
-    ``select_eval`` scores a table on ``select_steps``-step episodes (``--select-every``).
+    ``select_eval`` scores a table on ``select_steps``-step episodes (``--select-every``;
+    None without it).
     """
     start_chunk = int(ts.iteration) // config.chunk_iters
     prog = Progress(start_chunk=start_chunk)
@@ -420,7 +459,6 @@ def train_chunks(
     last_saved = int(ts.iteration)
     stop.check()  # a signal while compiling: stop before the first chunk, nothing saved
     stop.defer = True
-    scored_yet = False  # whether this process has run (so compiled) a selection
     try:
         for chunk in range(start_chunk, config.num_chunks):
             if config.stop_when_solved and bool(ts.solved):
@@ -438,9 +476,7 @@ def train_chunks(
             # The table a run ends with (budget spent or solved) is always a candidate.
             last = chunk == config.num_chunks - 1 or (config.stop_when_solved and bool(ts.solved))
             if selection_due(config, chunk, int(ts.env_steps), last):
-                if not scored_yet:
-                    print("selection: compiling the greedy evaluation", file=sys.stderr, flush=True)
-                    scored_yet = True
+                assert select_eval is not None  # built whenever --select-every is on
                 t_select = time.perf_counter()
                 ts, prog.last_score = select_best(
                     ts,
@@ -565,21 +601,28 @@ def _run_locked(
     ts, mngr = restore_or_init(config, out, programs)
     checkpoint.write_json_atomic(out / "config.json", dataclasses.asdict(config))
 
-    where = f" over {programs.shards} CPU devices" if programs.shards > 1 else ""
-    print(f"compiling the training chunk{where}", file=sys.stderr, flush=True)
-    t_compile = time.perf_counter()
-    chunk_fn = programs.chunk.lower(ts, hyper).compile()
-    compile_s = time.perf_counter() - t_compile
     params = programs.params
     control_dt = float(params.control_dt)
 
     @functools.cache
-    def greedy_eval(episodes: int, steps: int) -> GreedyEval:
+    def greedy_eval(episodes: int, steps: int) -> CompiledAside:
         # One program per shape: selection's serves the final test too (final_batch).
-        return make_greedy_eval(config, params, episodes, steps, programs.mesh)
+        fn = make_greedy_eval(config, params, episodes, steps, programs.mesh)
+        return CompiledAside(fn, config)
 
     select_steps = selection_steps(config, control_dt)
-    select_eval = greedy_eval(config.select_episodes, select_steps)
+    final_shape = (final_batch(config, control_dt, final_eval), final_horizon(config, control_dt))
+    # The first scoring program the run plays compiles beside the chunk, not after it.
+    select_eval = greedy_eval(config.select_episodes, select_steps) if config.select_every else None
+    if select_eval is None and final_eval:
+        greedy_eval(*final_shape)
+    where = f" over {programs.shards} CPU devices" if programs.shards > 1 else ""
+    scoring = select_eval is not None or final_eval > 0
+    aside = ", and the greedy evaluation beside it" if scoring else ""
+    print(f"compiling the training chunk{where}{aside}", file=sys.stderr, flush=True)
+    t_compile = time.perf_counter()
+    chunk_fn = programs.chunk.lower(ts, hyper).compile()
+    compile_s = time.perf_counter() - t_compile
     ts, prog = train_chunks(
         config, ts, chunk_fn, hyper, select_eval, select_steps, mngr, out, t_start, progress, stop
     )
@@ -592,9 +635,8 @@ def _run_locked(
     summary["devices"] = programs.shards
     if final_eval and prog.interrupted is None:
         try:
-            batch = final_batch(config, control_dt, final_eval)
-            final = greedy_eval(batch, final_horizon(config, control_dt))
-            summary.update(_final_scores(config, params, ts, final, final_eval // batch))
+            final = greedy_eval(*final_shape)
+            summary.update(_final_scores(config, params, ts, final, final_eval // final_shape[0]))
         except StoppedBySignalError as err:  # the checkpoint is saved: skip only the evaluation
             summary["interrupted"] = signal.Signals(err.signum).name
             print(f"\n{err}: final evaluation skipped", file=sys.stderr, flush=True)

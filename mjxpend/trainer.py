@@ -208,6 +208,48 @@ class Targets:
     keep: jax.Array  # (B,) bool, False: the transition leaves the table alone
 
 
+def one_step_targets(
+    config: TrainConfig,
+    q: jax.Array,
+    s: jax.Array,
+    actions: jax.Array,
+    nxt: envlib.State,
+    s_next: jax.Array,
+    gamma: jax.Array,
+) -> Targets:
+    """One-step TD targets (B,) of the cells ``s`` acted in, ``s_next`` reached."""
+    target = td_targets(
+        q,
+        nxt.reward,
+        s_next,
+        nxt.terminated,
+        gamma,
+        state=s,
+        action=actions,
+        operator=config.td_operator,
+        beta=config.al_beta,
+    )
+    return Targets(state=s, action=actions, target=target, keep=~nxt.physics_fault)
+
+
+def window_targets(
+    config: TrainConfig, q: jax.Array, history: History, iteration: jax.Array, gamma: jax.Array
+) -> Targets:
+    """n-step targets (B,) of a window's oldest transitions; kept once the window is full."""
+    target = nstep_targets(
+        q, history.reward, history.terminated, history.done, history.next_state, gamma
+    )
+    if config.td_operator == "advantage":
+        target = target - advantage_gap(q, history.state[0], history.action[0], config.al_beta)
+    # The oldest transition learns once the window is full, unless a physics fault lies
+    # inside its episode's part of the window.
+    faulty = jnp.any(history.fault & in_episode(history.done), axis=0)  # (B,)
+    full = iteration >= config.n_step - 1
+    return Targets(
+        state=history.state[0], action=history.action[0], target=target, keep=full & ~faulty
+    )
+
+
 def batch_targets(
     config: TrainConfig,
     q: jax.Array,
@@ -225,18 +267,7 @@ def batch_targets(
     cells of their pre-reset next observations; ``history`` is None for one-step TD.
     """
     if history is None:
-        target = td_targets(
-            q,
-            nxt.reward,
-            s_next,
-            nxt.terminated,
-            gamma,
-            state=s,
-            action=actions,
-            operator=config.td_operator,
-            beta=config.al_beta,
-        )
-        return None, Targets(state=s, action=actions, target=target, keep=~nxt.physics_fault)
+        return None, one_step_targets(config, q, s, actions, nxt, s_next, gamma)
     history = history.push(
         s,
         actions,
@@ -246,19 +277,45 @@ def batch_targets(
         s_next,
         nxt.physics_fault,
     )
-    target = nstep_targets(
-        q, history.reward, history.terminated, history.done, history.next_state, gamma
+    return history, window_targets(config, q, history, iteration, gamma)
+
+
+def mirror_rows(rows: jax.Array, n_states: int) -> jax.Array:
+    """Rows of the mirror cells, (x, v, c, w) -> (-x, -v, -c, -w), in the same table.
+
+    Cell ``s`` of a table of ``n_states`` cells mirrors to ``n_states - 1 - s`` (as
+    ``policy.mirror_cells``); table ``k``'s block of rows stays table ``k``'s.
+    """
+    return rows - 2 * (rows % n_states) + (n_states - 1)
+
+
+def mirrored_targets(
+    config: TrainConfig,
+    q: jax.Array,
+    history: History | None,
+    iteration: jax.Array,
+    s: jax.Array,
+    actions: jax.Array,
+    nxt: envlib.State,
+    s_next: jax.Array,
+    gamma: jax.Array,
+) -> Targets:
+    """``batch_targets``'s batch (B,) seen in the mirror (``--mirror-updates``).
+
+    The mirror cells, the other action, the same rewards and ends: ``history`` is the
+    window ``batch_targets`` returned (None for one-step TD), and the targets bootstrap
+    from the mirror cells' values.
+    """
+    n = config.n_states
+    if history is None:
+        twin_s, twin_next = mirror_rows(s, n), mirror_rows(s_next, n)
+        return one_step_targets(config, q, twin_s, 1 - actions, nxt, twin_next, gamma)
+    twin = history.replace(
+        state=mirror_rows(history.state, n),
+        action=1 - history.action,
+        next_state=mirror_rows(history.next_state, n),
     )
-    if config.td_operator == "advantage":
-        target = target - advantage_gap(q, history.state[0], history.action[0], config.al_beta)
-    # The oldest transition learns once the window is full, unless a physics fault lies
-    # inside its episode's part of the window.
-    faulty = jnp.any(history.fault & in_episode(history.done), axis=0)  # (B,)
-    full = iteration >= config.n_step - 1
-    oldest = Targets(
-        state=history.state[0], action=history.action[0], target=target, keep=full & ~faulty
-    )
-    return history, oldest
+    return window_targets(config, q, twin, iteration, gamma)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -371,6 +428,11 @@ def make_train(
         history, batch = batch_targets(
             config, ts.q, ts.history, ts.iteration, s, actions, nxt, s_next, hyper.gamma
         )
+        if config.mirror_updates:  # (2B,): every transition and its mirror image
+            twin = mirrored_targets(
+                config, ts.q, history, ts.iteration, s, actions, nxt, s_next, hyper.gamma
+            )
+            batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch, twin)
         q, count = td_update(
             ts.q,
             batch.state,

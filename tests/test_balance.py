@@ -137,7 +137,7 @@ def test_fill_rare_cells_grows_rings_and_keeps_a_table_without_rare_cells() -> N
     np.testing.assert_array_equal(got, np.ones(12, int))  # the whole grid follows the corner
     busy = np.full((12, 2), 500.0)
     np.testing.assert_array_equal(fill_rare_cells(q, busy, FILL_BINS, 100), q)
-    config = TrainConfig(bins=FILL_BINS, tables=1)
+    config = TrainConfig(bins=FILL_BINS, tables=1, mirror=False)
     np.testing.assert_array_equal(read_policy(config, q, visits), q)  # --fill-visits 0: off
 
 
@@ -145,7 +145,7 @@ def test_the_run_reads_its_tables_with_its_fill(tiny_trainer: SimpleNamespace) -
     """``run.read_table``: the gathered table, filled from the run's visits when asked."""
     from mjxpend.run import read_table
 
-    config = tiny_trainer.config
+    config = dataclasses.replace(tiny_trainer.config, mirror=False)  # the fill alone
     k, n = config.tables, config.n_states
     q = np.zeros((k * n, 2), np.float32)
     q[:, 1] = 1.0  # forward in every cell of every table ...
@@ -170,8 +170,10 @@ def test_each_env_learns_into_its_own_table(tiny_trainer: SimpleNamespace) -> No
     ts, _ = tiny_trainer.chunk(ts, tiny_trainer.hyper)
     visits = np.asarray(ts.visits).reshape(k, n, 2).sum(axis=(1, 2))  # (K,)
     # The n-step window is full from iteration n_step - 1 on; from then every env's
-    # oldest transition updates its own table once per step.
-    updates = (config.chunk_iters - config.n_step + 1) * (config.num_envs // k)
+    # oldest transition updates its own table once per step (twice with --mirror-updates:
+    # the mirror cell too, in the same table).
+    per_step = 2 if config.mirror_updates else 1
+    updates = per_step * (config.chunk_iters - config.n_step + 1) * (config.num_envs // k)
     assert int(ts.physics_faults) == 0
     assert visits.tolist() == [updates] * k
 
@@ -283,7 +285,7 @@ def test_eval_flag_errors(flags: list[str], expect: str, capsys: pytest.CaptureF
 
 def test_chunk_average_is_the_policy(tiny_trainer: SimpleNamespace) -> None:
     """Each chunk moves avg_q by 1/N towards q; a checkpoint's policy is that average."""
-    config = tiny_trainer.config
+    config = dataclasses.replace(tiny_trainer.config, mirror=False)  # arrays as stored
     n = config.average_chunks
     ts0 = tiny_trainer.init(jax.random.key(0))
     ts1, _ = tiny_trainer.chunk(ts0, tiny_trainer.hyper)

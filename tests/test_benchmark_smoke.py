@@ -282,20 +282,29 @@ def test_batched_peer_update_matches_jax() -> None:
 
 
 def test_batched_trainer_learns_into_its_tables() -> None:
-    """A 8-env, 2-table, 3-step NativeTrainer: every kept transition lands in its own table."""
+    """A 8-env, 2-table, 3-step NativeTrainer: every kept transition lands in its own table,
+    and with --mirror-updates its twin in the mirror cell."""
     env_config = EnvConfig(robot="model1", max_steps=20)
     # Q starts at 0, so exactly the visited cells (returns > 0) move off it.
-    config = TrainConfig(env=env_config, num_envs=8, tables=2, n_step=3, q_init=0.0)
+    config = TrainConfig(
+        env=env_config, num_envs=8, tables=2, n_step=3, q_init=0.0, mirror_updates=True
+    )
     trainer = peer.NativeTrainer(config, physics="rollout", threads=2)
     trainer.run(40)
     assert trainer.env_steps == 320 and trainer.iteration == 40
     assert trainer.episodes >= 8  # every env truncates at 20 steps, if not earlier
-    # The 3-step window learns from iteration 2 on: 38 updates per env.
-    assert int(trainer.visits.sum()) == 38 * 8 - trainer.physics_faults
+    # The 3-step window learns from iteration 2 on: 38 updates per env, and as many
+    # of its mirror twin (--mirror-updates), in the same table.
+    assert int(trainer.visits.sum()) == 2 * (38 * 8 - trainer.physics_faults)
     s = config.n_states
     half = trainer.visits.reshape(2, s, 2).sum(axis=(1, 2))  # (tables,)
-    np.testing.assert_array_equal(half, [38 * 4, 38 * 4])
+    np.testing.assert_array_equal(half, [2 * 38 * 4, 2 * 38 * 4])
     np.testing.assert_array_equal(trainer.q > 0, trainer.visits > 0)
+    mirrored = trainer.visits.reshape(2, s, 2)[:, ::-1, ::-1]  # each cell's mirror twin's
+    np.testing.assert_array_equal(trainer.visits.reshape(2, s, 2), mirrored)
+    np.testing.assert_allclose(
+        trainer.q.reshape(2, s, 2), trainer.q.reshape(2, s, 2)[:, ::-1, ::-1]
+    )
 
 
 @pytest.mark.slow  # the benchmark smoke: greedy_probe.py end to end on model2

@@ -123,8 +123,9 @@ def test_eval_table_choice(ckpt: Path, tmp_path: Path) -> None:
     target = tmp_path / "last.json"
     args = [str(ckpt), *EVAL_SHAPE, "--no-plots", "--json", str(target)]
     assert eval_main([*args, "--table", "last"]) == 0
-    assert json.loads(target.read_text())["table"] == "last table"
-    off = TrainConfig(env=EnvConfig(robot="model1"), select_every=0)
+    assert json.loads(target.read_text())["table"] == "last table, mirror-averaged"
+    # Read as learned (no --mirror): the chosen arrays are the checkpoint's own.
+    off = TrainConfig(env=EnvConfig(robot="model1"), select_every=0, mirror=False)
     on = dataclasses.replace(off, select_every=5)
     q, best = np.zeros((off.n_states, 2)), np.ones((off.n_states, 2))
     flat = {"q": q, "best_q": best, "best_score": np.float32(0.5), "best_env_step": 8}
@@ -136,11 +137,34 @@ def test_eval_table_choice(ckpt: Path, tmp_path: Path) -> None:
     assert checkpoint.choose_table(on, unscored, "selected")[0] is q
 
 
+def test_eval_mirror_flag(
+    ckpt: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    """--no-mirror reads a mirrored run's table as learned; a selected table, stored
+    mirror-averaged, refuses it in one line."""
+    target = tmp_path / "m.json"
+    args = [str(ckpt), *EVAL_SHAPE, "--no-plots", "--json", str(target), "--table", "last"]
+    assert eval_main([*args, "--no-mirror"]) == 0
+    assert json.loads(target.read_text())["table"] == "last table"
+    real_load = checkpoint.load
+
+    def selected_load(*a, **kw):  # the tiny run, as if selection had kept a table
+        config, flat, step, warnings = real_load(*a, **kw)
+        flat = {**flat, "best_score": np.float32(0.9)}
+        return dataclasses.replace(config, select_every=5), flat, step, warnings
+
+    monkeypatch.setattr(checkpoint, "load", selected_load)
+    capsys.readouterr()
+    assert eval_main([str(ckpt), *EVAL_SHAPE, "--no-plots", "--no-mirror"]) == 2
+    err = capsys.readouterr().err
+    assert "--no-mirror reads only" in err and "Traceback" not in err
+
+
 def test_eval_fill_visits_reads_rare_cells_from_their_neighbours(
     ckpt: Path, tmp_path: Path
 ) -> None:
     """--fill-visits N rewrites the rare cells of the table read, and says so."""
-    config = TrainConfig(env=EnvConfig(robot="model1"), tables=1, fill_visits=10)
+    config = TrainConfig(env=EnvConfig(robot="model1"), tables=1, fill_visits=10, mirror=False)
     n = config.n_states
     q = np.zeros((n, 2), np.float32)
     q[:, 1] = 1.0  # forward everywhere ...

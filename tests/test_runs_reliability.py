@@ -151,13 +151,28 @@ def test_a_signal_inside_a_gc_callback_is_silent_and_stops_at_the_next_check(
     assert sys.unraisablehook is not stop._unraisable  # restored on exit
 
 
+# train.py whose selections announce themselves and last seconds: a signal sent on the
+# announcement lands inside one.
+SLOW_SELECT = """
+import sys, time
+from mjxpend import run, traincli
+real = run.select_best
+def slow(*args, **kwargs):
+    print("SELECTING", file=sys.stderr, flush=True)
+    time.sleep(2)
+    return real(*args, **kwargs)
+run.select_best = slow
+sys.exit(traincli.main(sys.argv[1:]))
+"""
+
+
 @pytest.mark.slow
 def test_signal_during_selection_saves_the_chunk_and_resume_is_exact(tmp_path) -> None:
     """SIGTERM while the first selection evaluates: that chunk is scored, saved; resume exact."""
     out = tmp_path / "sel"
     select = ["--select-every", "1", "--select-episodes", "4"]
-    child = Watched(["train.py", *tiny_flags(out, 40 * CHUNK), *select])
-    assert child.wait_for("selection: compiling", 300), "".join(child.lines)
+    child = Watched(["-c", SLOW_SELECT, *tiny_flags(out, 40 * CHUNK), *select])
+    assert child.wait_for("SELECTING", 300), "".join(child.lines)
     child.proc.send_signal(signal.SIGTERM)
     code, err = child.finish(240)
     assert code == 130 and "Traceback" not in err, err[-3000:]

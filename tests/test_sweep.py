@@ -12,6 +12,7 @@ from helpers import MJX_TIMEOUT_S, tiny_config
 
 from mjxpend import sweep
 from mjxpend.config import ConfigError, TrainConfig
+from mjxpend.policy import mirror_average
 from mjxpend.task import EnvConfig
 from mjxpend.trainer import Hyper, TrainState, hyper_from_config
 
@@ -70,14 +71,14 @@ def test_run_sweep_writes_results(tmp_path) -> None:
 def test_sweep_scores_each_runs_policy_table(tmp_path) -> None:
     """A sweep scores what train.py's run would use: the chunk average, not the last q;
     the last q with --average-chunks 0; rare cells filled with --fill-visits."""
-    config = tiny_config(tmp_path)  # tiny_config averages chunks
+    config = tiny_config(tmp_path, mirror=False)  # tiny_config averages chunks
     assert config.average_chunks > 0
     last = np.zeros((2, config.table_rows, 2), np.float32)  # (R, K * S, 2) for 2 runs
     average = np.tile(np.float32([1.0, 2.0]), (2, config.table_rows, 1))  # action 1 everywhere
     visits = np.full(last.shape, 1000, np.int32)
     ts = TrainState(q=last, avg_q=average, visits=visits, **dict.fromkeys(PLACEHOLDERS))
     np.testing.assert_array_equal(sweep.policy_tables(config, ts), average)
-    no_average = tiny_config(tmp_path, average_chunks=0)
+    no_average = tiny_config(tmp_path, average_chunks=0, mirror=False)
     np.testing.assert_array_equal(sweep.policy_tables(no_average, ts), last)
     # Run 1, cell 0 in every table: action 0, never visited; its neighbours say action 1.
     rows = np.arange(config.tables) * config.n_states  # cell 0 of each table
@@ -85,11 +86,14 @@ def test_sweep_scores_each_runs_policy_table(tmp_path) -> None:
     odd[1, rows] = (5.0, 0.0)
     rare = visits.copy()
     rare[1, rows] = 0
-    fill = tiny_config(tmp_path, fill_visits=100)
+    fill = tiny_config(tmp_path, fill_visits=100, mirror=False)
     filled = sweep.policy_tables(fill, ts.replace(avg_q=odd, visits=rare))
     assert (filled[1, rows, 1] > filled[1, rows, 0]).all()  # re-voted to its neighbours'
     np.testing.assert_array_equal(filled[0], odd[0])  # run 0 has no rare cell
     np.testing.assert_array_equal(sweep.policy_tables(config, ts.replace(avg_q=odd)), odd)
+    mirrored = sweep.policy_tables(tiny_config(tmp_path), ts.replace(avg_q=odd))  # the default
+    expect = [mirror_average(t, config.n_states) for t in odd]
+    np.testing.assert_array_equal(mirrored, expect)
 
 
 def test_sweep_grammar_and_memory_refusal(tmp_path, monkeypatch) -> None:

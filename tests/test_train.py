@@ -15,6 +15,7 @@ from mjxpend import run as run_module
 from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
 from mjxpend.env import make_params
 from mjxpend.evaluate import rollout
+from mjxpend.policy import read_policy
 from mjxpend.qlearning import greedy_policy
 from mjxpend.run import run, select_best
 from mjxpend.trainer import TrainState, hyper_from_config, make_train
@@ -278,8 +279,10 @@ def test_run_selects_the_best_evaluated_table(tmp_path, monkeypatch) -> None:
     _, flat, _, _ = checkpoint.load(tmp_path)
     assert flat["best_q"].shape == flat["q"].shape
     if best == len(scores) - 1:
-        # Selection scores the run's policy table: the chunk average (--average-chunks).
-        np.testing.assert_array_equal(flat["best_q"], flat["avg_q"])
+        # Selection scores the run's policy table: the chunk average (--average-chunks),
+        # as the policy reads it (--mirror).
+        read = read_policy(config, flat["avg_q"], flat["visits"])
+        np.testing.assert_array_equal(flat["best_q"], read)
 
 
 def test_selection_waits_for_its_start_and_plays_its_own_horizon(tmp_path, monkeypatch) -> None:
@@ -363,3 +366,24 @@ def test_q_init_defaults_to_the_largest_return() -> None:
     assert TrainConfig(gamma=0.995, q_init=7.0).q_start == 7.0
     back = config_from_dict(config_to_dict(TrainConfig(q_init=None)))
     assert back.q_init is None and back.q_start == pytest.approx(100.0)
+
+
+def test_an_evaluation_compiled_aside_plays_as_its_jit() -> None:
+    """``run.CompiledAside``: the program compiled on a worker thread returns what the
+    jitted function does; a function without ``lower`` is called as is; a compile
+    error is raised by the call, on the caller's thread."""
+    config = TrainConfig(bins=(3, 2, 4, 5), tables=2)
+
+    def lengths(q: jax.Array, key: jax.Array) -> jax.Array:
+        noise = jax.random.uniform(key, (3,))  # (E,) one per "episode"
+        return jnp.sum(q) + noise
+
+    q = np.arange(config.table_rows * 2, dtype=np.float32).reshape(-1, 2)  # (K * S, 2)
+    key = jax.random.key(7)
+    aside = run_module.CompiledAside(jax.jit(lengths), config)
+    np.testing.assert_array_equal(aside(q, key), jax.jit(lengths)(q, key))
+    plain = run_module.CompiledAside(lengths, config)
+    np.testing.assert_array_equal(plain(q, key), lengths(q, key))
+    broken = run_module.CompiledAside(jax.jit(lambda q, key: q @ jnp.ones(3)), config)
+    with pytest.raises(TypeError):
+        broken(q, key)
