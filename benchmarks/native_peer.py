@@ -49,6 +49,7 @@ from mjxpend.config import PAPER_EPISODE_STEPS, TrainConfig, validate
 from mjxpend.controller import nominal_feet, stand_targets
 from mjxpend.env import EnvConfig, settle
 from mjxpend.robot import leg_ik, load_model, read_geometry
+from mjxpend.trainer import mirror_rows
 
 PHYSICS: tuple[str, ...] = ("rollout", "data")
 
@@ -585,22 +586,22 @@ class NativeTrainer:
         if h is None:
             batch = self._one_step(s, actions, tr, s_next)
         else:
-            new = (s, actions, tr.reward, tr.terminated, tr.terminated | tr.truncated, s_next)
-            for name, x in zip(h, (*new, tr.fault), strict=True):
+            done = tr.terminated | tr.truncated
+            new = (s, actions, tr.reward, tr.terminated, done, s_next, tr.fault)
+            for name, x in zip(h, new, strict=True):
                 h[name][:-1] = h[name][1:]  # drop the oldest, append the newest
                 h[name][-1] = x
             batch = self._window(h)
         if not self.config.mirror_updates:
             return batch
         n = self.config.n_states
-
-        def mirror(rows: np.ndarray) -> np.ndarray:  # the mirror cell, in the same table
-            return rows - 2 * (rows % n) + (n - 1)
-
         if h is None:
-            twin = self._one_step(mirror(s), 1 - actions, tr, mirror(s_next))
+            twin = self._one_step(mirror_rows(s, n), 1 - actions, tr, mirror_rows(s_next, n))
         else:
-            seen = {"state": mirror(h["state"]), "next_state": mirror(h["next_state"])}
+            seen = {
+                "state": mirror_rows(h["state"], n),
+                "next_state": mirror_rows(h["next_state"], n),
+            }
             twin = self._window({**h, **seen, "action": 1 - h["action"]})
         return tuple(np.concatenate([a, b]) for a, b in zip(batch, twin, strict=True))
 

@@ -203,15 +203,16 @@ class CompiledAside:
             except Exception as err:  # re-raised on the calling thread
                 self._error = err
 
-        # Not a daemon: a run stopped meanwhile exits once the compile returns (XLA
-        # cannot be interrupted), never with a thread inside XLA at shutdown.
-        self._thread = threading.Thread(target=compile_, name="compile-eval")
+        self._thread: threading.Thread | None = None
         if lower is not None:
+            # Not a daemon: a run stopped meanwhile exits once the compile returns (XLA
+            # cannot be interrupted), never with a thread inside XLA at shutdown.
+            self._thread = threading.Thread(target=compile_, name="compile-eval")
             self._thread.start()
 
     def __call__(self, q: Any, key: jax.Array) -> jax.Array:
         """Episode lengths (E,) of the greedy table ``q`` (K * S, 2) from ``key``'s starts."""
-        if self._thread.ident is not None:  # started
+        if self._thread is not None:
             self._thread.join()
         if self._error is not None:
             raise self._error

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import TypeVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -26,6 +28,8 @@ from mjxpend.qlearning import (
     td_targets,
     td_update,
 )
+
+RowsT = TypeVar("RowsT", jax.Array, np.ndarray)  # int row indices, any shape
 
 
 @struct.dataclass
@@ -280,11 +284,12 @@ def batch_targets(
     return history, window_targets(config, q, history, iteration, gamma)
 
 
-def mirror_rows(rows: jax.Array, n_states: int) -> jax.Array:
+def mirror_rows(rows: RowsT, n_states: int) -> RowsT:
     """Rows of the mirror cells, (x, v, c, w) -> (-x, -v, -c, -w), in the same table.
 
     Cell ``s`` of a table of ``n_states`` cells mirrors to ``n_states - 1 - s`` (as
-    ``policy.mirror_cells``); table ``k``'s block of rows stays table ``k``'s.
+    ``policy.mirror_cells``); table ``k``'s block of rows stays table ``k``'s. Plain
+    arithmetic: numpy rows too (the native peer's).
     """
     return rows - 2 * (rows % n_states) + (n_states - 1)
 
