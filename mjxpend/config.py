@@ -62,7 +62,7 @@ class TrainConfig:
     seed: int = _help("PRNG seed", default=0)
     total_steps: int = _help(
         "budget in env transitions, cumulative across --resume (rounded up to whole chunks)",
-        default=4_000_000,
+        default=3_072_000,
     )
     chunk_iters: int = _help("batched steps per jitted chunk (progress period)", default=50)
     tables: int = _help(

@@ -613,16 +613,19 @@ def _run_locked(
 
     select_steps = selection_steps(config, control_dt)
     final_shape = (final_batch(config, control_dt, final_eval), final_horizon(config, control_dt))
+    where = f" over {programs.shards} CPU devices" if programs.shards > 1 else ""
+    scoring = bool(config.select_every) or final_eval > 0
+    aside = ", and the greedy evaluation beside it" if scoring else ""
+    print(f"compiling the training chunk{where}{aside}", file=sys.stderr, flush=True)
+    t_compile = time.perf_counter()
+    # Tracing holds the GIL and XLA's compile does not: the chunk is traced before the
+    # scoring program starts tracing on its thread, so the two tracings never take turns.
+    lowered = programs.chunk.lower(ts, hyper)
     # The first scoring program the run plays compiles beside the chunk, not after it.
     select_eval = greedy_eval(config.select_episodes, select_steps) if config.select_every else None
     if select_eval is None and final_eval:
         greedy_eval(*final_shape)
-    where = f" over {programs.shards} CPU devices" if programs.shards > 1 else ""
-    scoring = select_eval is not None or final_eval > 0
-    aside = ", and the greedy evaluation beside it" if scoring else ""
-    print(f"compiling the training chunk{where}{aside}", file=sys.stderr, flush=True)
-    t_compile = time.perf_counter()
-    chunk_fn = programs.chunk.lower(ts, hyper).compile()
+    chunk_fn = lowered.compile()
     compile_s = time.perf_counter() - t_compile
     ts, prog = train_chunks(
         config, ts, chunk_fn, hyper, select_eval, select_steps, mngr, out, t_start, progress, stop
