@@ -718,9 +718,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Train ``NativeTrainer`` on a ``train.py`` config, stop when solved; print the result."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     extra = {k: vars(args).pop(k) for k in ("physics", "threads", "json")}
     config = validate(config_from_args(args))
+    unsupported = [
+        flag
+        for flag, on in (
+            ("--randomize", config.env.randomize),
+            ("--init-x-cm", config.env.init_x_cm),
+        )
+        if on
+    ]
+    if unsupported:
+        parser.error(
+            "the native peer steps the nominal robot from centred starts only; drop "
+            + ", ".join(unsupported)
+        )
     trainer = NativeTrainer(config, physics=extra["physics"], threads=extra["threads"])
     iterations = config.num_chunks * config.chunk_iters
     t0 = time.perf_counter()

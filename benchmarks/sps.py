@@ -11,7 +11,12 @@ Measured side by side in one run, on the same robot MJCF and physics options:
    ``MjData`` per env over a thread pool, vectorised numpy controller and Q-update);
 4. the CPU limit: ``mujoco.rollout`` with several threads, open loop, physics only;
 5. compile time of the training step and time-to-first-step with and without the
-   JAX persistent compilation cache (fresh subprocesses), optionally time-to-solve.
+   JAX persistent compilation cache (fresh subprocesses), optionally time-to-solve;
+6. the headline ratios, paired: at the ratio batch size the trainer on every core, the
+   trainer on one core and the batched native peer are timed one call each in turn,
+   round after round, and each ratio is the median of its per-round ratios, so the
+   host's speed, which drifts by tens of percent within a minute, is the same on both
+   sides of every ratio.
 
 python benchmarks/sps.py --json out.json --md out.md --plot out.png
 """
@@ -28,6 +33,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -195,13 +201,22 @@ def train_config(env_config: EnvConfig, n: int, steps: int, devices: int) -> Tra
     )
 
 
-def bench_train(
-    params: EnvParams, env_config: EnvConfig, n: int, steps: int, repeats: int, devices: int = 0
-) -> dict[str, Any]:
+@dataclasses.dataclass
+class TrainProgram:
+    """``train.py``'s compiled chunk for one batch, ready to be timed call by call."""
+
+    call: Callable[[], None]  # one chunk, blocking; the state carries over
+    devices: int
+    lower_s: float
+    compile_s: float
+    physics_faults: Callable[[], int]  # so far, over every call
+
+
+def train_program(env_config: EnvConfig, n: int, steps: int, devices: int = 0) -> TrainProgram:
     """The jitted training chunk of ``train.py`` (``chunk_iters=steps``) for ``n`` envs.
 
     ``devices`` 0 is ``train.py``'s default (every core, ``mjxpend.cores``); 1 is the
-    same trainer held to one device, so one core. ``params`` gives the physics-step count.
+    same trainer held to one device, so one core.
     """
     config = train_config(env_config, n, steps, devices)
     mesh = cores.training_mesh(config)
@@ -216,19 +231,37 @@ def bench_train(
         new_ts, _ = compiled(holder[0], hyper)
         holder[0] = jax.block_until_ready(new_ts)
 
-    times = common.time_calls(call, repeats)
+    return TrainProgram(
+        call=call,
+        devices=1 if mesh is None else mesh.devices.size,
+        lower_s=lower_s,
+        compile_s=compile_s,
+        physics_faults=lambda: int(holder[0].physics_faults),
+    )
+
+
+def bench_train(
+    params: EnvParams, env_config: EnvConfig, n: int, steps: int, repeats: int, devices: int = 0
+) -> tuple[dict[str, Any], TrainProgram]:
+    """``train_program`` timed ``repeats`` calls, and the program (``bench_paired`` reuses it).
+
+    ``params`` gives the physics-step count.
+    """
+    program = train_program(env_config, n, steps, devices)
+    times = common.time_calls(program.call, repeats)
     t = common.median(times)
-    return {
+    row = {
         "num_envs": n,
         "chunk_iters": steps,
-        "devices": 1 if mesh is None else mesh.devices.size,
+        "devices": program.devices,
         "control_steps_per_s": n * steps / t,
         "physics_steps_per_s": n * steps * params.substeps / t,
         "times_s": times,
-        "lower_s": lower_s,
-        "compile_s": compile_s,
-        "physics_faults": int(holder[0].physics_faults),
+        "lower_s": program.lower_s,
+        "compile_s": program.compile_s,
+        "physics_faults": program.physics_faults(),
     }
+    return row, program
 
 
 def bench_native_peer(env_config: EnvConfig, steps: int, repeats: int) -> dict[str, Any]:
@@ -247,15 +280,21 @@ def bench_native_peer(env_config: EnvConfig, steps: int, repeats: int) -> dict[s
     }
 
 
-def bench_native_batched_peer(
-    env_config: EnvConfig, n: int, steps: int, repeats: int, physics: str, threads: int
-) -> dict[str, Any]:
+def batched_peer(env_config: EnvConfig, n: int, steps: int, physics: str, threads: int) -> Any:
     """The batched native trainer (``NativeTrainer``) on ``n`` envs with ``train[]``'s config."""
     config = TrainConfig(env=env_config, num_envs=n, chunk_iters=steps)
     if n % config.tables:
         # Tiny smoke batches (2 envs) cannot split into 4 tables; the peer validates.
         config = dataclasses.replace(config, tables=1)
-    trainer = NativeTrainer(config, physics=physics, threads=threads)
+    return NativeTrainer(config, physics=physics, threads=threads)
+
+
+def bench_native_batched_peer(
+    env_config: EnvConfig, n: int, steps: int, repeats: int, physics: str, threads: int
+) -> dict[str, Any]:
+    """``batched_peer`` timed ``repeats`` calls of ``steps`` batched steps."""
+    trainer = batched_peer(env_config, n, steps, physics, threads)
+    config = trainer.config
     times = common.time_calls(lambda: trainer.run(steps), repeats)
     t = common.median(times)
     return {
@@ -270,6 +309,36 @@ def bench_native_batched_peer(
         "times_s": times,
         "episodes": trainer.episodes,
         "physics_faults": trainer.physics_faults,
+    }
+
+
+def bench_paired(calls: dict[str, Callable[[], None]], rounds: int) -> dict[str, list[float]]:
+    """Wall seconds of each engine's calls, one call of every engine per round, in turn.
+
+    One untimed round first. Every call does the same transitions (the ratio batch, one
+    chunk), so a ratio of two engines' seconds within one round is their speed ratio
+    under the same host conditions.
+    """
+    for call in calls.values():
+        call()
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            call()
+            times[name].append(time.perf_counter() - t0)
+    return times
+
+
+def paired_ratios(times: dict[str, list[float]]) -> dict[str, Any]:
+    """The two headline ratios as medians of their per-round ratios (``bench_paired``)."""
+    vs_peer = [p / t for p, t in zip(times["native_batched_peer"], times["train"], strict=True)]
+    vs_one = [o / t for o, t in zip(times["train_one_core"], times["train"], strict=True)]
+    return {
+        "ratio_train_vs_native_batched_peer": common.median(vs_peer),
+        "ratio_train_all_cores_vs_one": common.median(vs_one),
+        "rounds_train_vs_native_batched_peer": vs_peer,
+        "rounds_train_all_cores_vs_one": vs_one,
     }
 
 
@@ -517,14 +586,38 @@ def to_markdown(result: dict[str, Any]) -> str:
         "",
         f"**ratio_train_vs_native_peer** ({result['ratio_num_envs']} envs): "
         f"{result['ratio_train_vs_native_peer']:.2f}  ",
-        f"**ratio_train_vs_native_batched_peer** ({result['ratio_num_envs']} envs): "
-        f"{result['ratio_train_vs_native_batched_peer']:.2f}  ",
-        f"**ratio_train_all_cores_vs_one** ({result['ratio_num_envs']} envs): "
-        f"{common.fmt(result.get('ratio_train_all_cores_vs_one'), 2)}  ",
+        f"**ratio_train_vs_native_batched_peer** ({result['ratio_num_envs']} envs, paired): "
+        f"{result['ratio_train_vs_native_batched_peer']:.2f} (separate blocks: "
+        f"{result['ratio_train_vs_native_batched_peer_blocks']:.2f})  ",
+        f"**ratio_train_all_cores_vs_one** ({result['ratio_num_envs']} envs, paired): "
+        f"{common.fmt(result.get('ratio_train_all_cores_vs_one'), 2)} (separate blocks: "
+        f"{common.fmt(result.get('ratio_train_all_cores_vs_one_blocks'), 2)})  ",
         f"**ratio_mjx_vs_rollout** ({result['ratio_num_envs']} envs): "
         f"{result['ratio_mjx_vs_rollout']:.2f}  ",
         f"**ratio_mjx_procs_vs_rollout** ({result['ratio_num_envs']} envs, "
         f"{s['procs']} processes): {common.fmt(result['ratio_mjx_procs_vs_rollout'], 2)}",
+    ]
+    paired = result["paired"]
+    parts += [
+        "",
+        f"Paired rounds ({paired['rounds']} rounds at {paired['num_envs']} envs, one call of "
+        f"{paired['steps_per_call']} steps of each engine per round, in turn; the native "
+        f"peer on `{paired['native_batched_peer_physics']}`): each headline ratio is the "
+        "median of its per-round ratios.",
+        "",
+        common.md_table(
+            ["ratio", "median", "lowest round", "highest round"],
+            [
+                [name, f"{paired[name]:.2f}", f"{min(rounds):.2f}", f"{max(rounds):.2f}"]
+                for name, rounds in (
+                    (key, paired["rounds_" + key.removeprefix("ratio_")])
+                    for key in (
+                        "ratio_train_vs_native_batched_peer",
+                        "ratio_train_all_cores_vs_one",
+                    )
+                )
+            ],
+        ),
     ]
     if fs:
         fs_rows = [
@@ -748,6 +841,7 @@ def main(argv: list[str] | None = None) -> int:
         return out
 
     batched_runs = batched_round()
+    paired_programs: dict[str, Callable[[], None]] = {}  # the trainers at ref_n
     keys = ("mjx_physics", "mjx_physics_procs", "mjx_control", "train", "train_one_core", "rollout")
     for key in keys:
         result[key] = []
@@ -768,14 +862,32 @@ def main(argv: list[str] | None = None) -> int:
         log(f"{n} envs: MJX control")
         result["mjx_control"].append(bench_mjx_control(params, n, args.steps, args.repeats))
         log(f"{n} envs: training step (every core, as train.py)")
-        result["train"].append(bench_train(params, env_config, n, args.steps, args.repeats))
+        row, every_core = bench_train(params, env_config, n, args.steps, args.repeats)
+        result["train"].append(row)
         log(f"{n} envs: training step held to one core (--devices 1)")
-        result["train_one_core"].append(
-            bench_train(params, env_config, n, args.steps, args.repeats, devices=1)
-        )
+        row, one_core = bench_train(params, env_config, n, args.steps, args.repeats, devices=1)
+        result["train_one_core"].append(row)
+        if n == ref_n:
+            paired_programs = {"train": every_core.call, "train_one_core": one_core.call}
     log("native peer again")
     native_runs.append(bench_native_peer(env_config, args.native_steps, args.repeats))
     batched_runs += batched_round()
+    # The peer's backend that was fastest in its rounds above: favouring the peer.
+    peer_physics = max(batched_runs, key=lambda r: r["control_steps_per_s"])["physics"]
+    rounds = 2 * args.repeats
+    log(f"paired rounds at {ref_n} envs: every core, one core, native peer ({peer_physics})")
+    peer = batched_peer(env_config, ref_n, args.steps, peer_physics, batched_threads)
+    paired_calls = {**paired_programs, "native_batched_peer": lambda: peer.run(args.steps)}
+    paired_times = bench_paired(paired_calls, rounds)
+    result["paired"] = {
+        "num_envs": ref_n,
+        "steps_per_call": args.steps,
+        "rounds": rounds,
+        "native_batched_peer_physics": peer_physics,
+        "native_batched_peer_threads": batched_threads,
+        "times_s": paired_times,
+        **paired_ratios(paired_times),
+    }
     # As for the 1-env peer: the fastest backend and run is the peer, favouring it.
     result["native_batched_peer"] = max(batched_runs, key=lambda r: r["control_steps_per_s"]) | {
         "runs": batched_runs
@@ -808,9 +920,14 @@ def main(argv: list[str] | None = None) -> int:
     result["ratios"] = {"per_num_envs": r["per_num_envs"]}
     result["ratio_num_envs"] = r["ratio_num_envs"]
     result["ratio_train_vs_native_peer"] = r["ratio_train_vs_native_peer"]
-    result["ratio_train_all_cores_vs_one"] = r["ratio_train_all_cores_vs_one"]
-    result["ratio_train_vs_native_batched_peer"] = r["ratio_train_vs_native_batched_peer"]
-    result["ratios"]["ratio_train_vs_native_batched_peer"] = r["ratio_train_vs_native_batched_peer"]
+    # The headline ratios are the paired ones; the ratios of the separate blocks of calls
+    # above stay beside them (``*_blocks``), as measured before the paired rounds existed.
+    for key in ("ratio_train_all_cores_vs_one", "ratio_train_vs_native_batched_peer"):
+        result[key] = result["paired"][key]
+        result[key + "_blocks"] = r[key]
+    result["ratios"]["ratio_train_vs_native_batched_peer"] = result[
+        "ratio_train_vs_native_batched_peer"
+    ]
     result["native_batched_peer_control_steps_per_s"] = result["native_batched_peer"][
         "control_steps_per_s"
     ]

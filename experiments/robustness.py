@@ -196,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = next(iter(tables.values()))["config"] if tables else base
     model = load_model(ns.robot)
     steps = horizon_steps(ns.seconds, model.opt.timestep * cfg.env.substeps)
-    env = dataclasses.replace(cfg.env, max_steps=steps, randomize=False)
+    # Centred starts for every controller, whatever start range a table trained on.
+    env = dataclasses.replace(cfg.env, max_steps=steps, randomize=False, init_x_cm=0.0)
     cfg = dataclasses.replace(cfg, env=env)
     params = envlib.make_params(env)
     geom = read_geometry(model)

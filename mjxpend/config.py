@@ -314,6 +314,10 @@ def validate(config: TrainConfig) -> TrainConfig:
             f"--cut-steps must be 0 (off) or >= 1, got {e.cut_steps}",
         ),
         (e.init_angle_deg >= 0 and e.init_rate_deg >= 0, "start ranges must be >= 0"),
+        (
+            0 <= e.init_x_cm < e.x_limit_cm,
+            f"--init-x-cm must be in [0, --x-limit-cm {e.x_limit_cm:g}), got {e.init_x_cm}",
+        ),
         (e.angle_limit_deg > 0 and e.x_limit_cm > 0, "limits must be positive"),
     ]
     checks.append((0 <= config.seed <= MAX_SEED, f"--seed must be in 0..{MAX_SEED}"))
@@ -326,6 +330,7 @@ def validate(config: TrainConfig) -> TrainConfig:
         ("delta-mm", (e.delta_mm,)),
         ("init-angle-deg", (e.init_angle_deg,)),
         ("init-rate-deg", (e.init_rate_deg,)),
+        ("init-x-cm", (e.init_x_cm,)),
         ("angle-limit-deg", (e.angle_limit_deg,)),
         ("x-limit-cm", (e.x_limit_cm,)),
         ("settle-s", (e.settle_s,)),

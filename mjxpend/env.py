@@ -66,12 +66,16 @@ class EnvParams:
     substeps: int = struct.field(pytree_node=False)
     max_steps: int = struct.field(pytree_node=False)
     leg_ctrl: tuple[int, ...] = struct.field(pytree_node=False)
+    leg_qpos: tuple[int, ...] = struct.field(pytree_node=False)  # in actuator order
     root_qpos: int = struct.field(pytree_node=False)
     root_dof: int = struct.field(pytree_node=False)
     pole_qpos: int = struct.field(pytree_node=False)
     pole_dof: int = struct.field(pytree_node=False)
     # Randomized physics: where each reset draws its episode from; None: the nominal robot.
     randomize: Ranges | None = None
+    # Starts off centre (``EnvConfig.init_x_cm``): the body displacement's half-range ()
+    # [m]; None: every start at the settled pose, and nothing of it is traced.
+    init_x: jax.Array | None = None
     # Random cuts (``EnvConfig.cut_steps``): the per-step chance () that a training
     # episode is truncated early; None: only ``max_steps`` truncates.
     cut_prob: jax.Array | None = None
@@ -147,11 +151,13 @@ def make_params(
         substeps=config.substeps,
         max_steps=config.max_steps,
         leg_ctrl=tuple(int(i) for i in geom.actuator_ids),
+        leg_qpos=tuple(int(i) for i in geom.qpos_adr),
         root_qpos=geom.root_qpos_adr,
         root_dof=geom.root_dof_adr,
         pole_qpos=geom.pole_qpos_adr,
         pole_dof=geom.pole_dof_adr,
         randomize=rand,
+        init_x=f32(config.init_x_cm * 1e-2) if config.init_x_cm > 0 else None,
         cut_prob=f32(1.0 / config.cut_steps) if config.cut_steps > 0 else None,
     )
 
@@ -221,10 +227,32 @@ def _start_data(key: jax.Array, params: EnvParams) -> mjx.Data:
     return data.replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
 
 
+def shift_start(
+    data: mjx.Data, key: jax.Array, params: EnvParams
+) -> tuple[mjx.Data, jax.Array, jax.Array]:
+    """(data, joint targets (12,), body command ()) of a start displaced by U(±init_x).
+
+    The body moves by b over feet that stay where they stood: the legs take the IK pose
+    of ``controller.body_targets(b)`` (the settled sag kept), the servos hold it, and the
+    controller continues from b, as if it had commanded it.
+    """
+    b = jax.random.uniform(key, (), minval=-params.init_x, maxval=params.init_x)  # [m]
+    q_cmd = controller.body_targets(b, params.controller)  # (12,)
+    legs = jnp.array(params.leg_qpos)
+    qpos = data.qpos.at[legs].add(q_cmd - params.q_stand).at[params.root_qpos].add(b)
+    ctrl = data.ctrl.at[jnp.array(params.leg_ctrl)].set(q_cmd)
+    return data.replace(qpos=qpos, ctrl=ctrl), q_cmd, b
+
+
 def reset(key: jax.Array, params: EnvParams) -> State:
     """Start an episode from a freshly drawn random start."""
     k_start, k_next = jax.random.split(key)
     data = _start_data(k_start, params)
+    q_cmd, b_cmd = params.q_stand, jnp.zeros(())
+    if params.init_x is not None:
+        # A key of its own: the tilt and rate are those of the centred reset.
+        k_next, k_x = jax.random.split(k_next)
+        data, q_cmd, b_cmd = shift_start(data, k_x, params)
     obs = observe(data, params)
     rand = None
     if params.randomize is not None:
@@ -236,8 +264,8 @@ def reset(key: jax.Array, params: EnvParams) -> State:
         data=data,
         obs=obs,
         final_obs=obs,
-        q_cmd=params.q_stand,
-        b_cmd=jnp.zeros(()),
+        q_cmd=q_cmd,
+        b_cmd=b_cmd,
         reward=jnp.zeros(()),
         terminated=false,
         truncated=false,

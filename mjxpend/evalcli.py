@@ -49,6 +49,11 @@ def build_parser() -> Parser:
         help="start pole rate drawn from U(-r, r) [deg/s] (default: the training run's)",
     )
     p.add_argument(
+        "--init-x-cm",
+        type=float,
+        help="start body displacement drawn from U(-a, a) [cm] (default: the training run's)",
+    )
+    p.add_argument(
         "--controller",
         choices=CONTROLLERS,
         default="qlearning",
@@ -111,7 +116,7 @@ def check_args(ns: Any, parser: Parser) -> None:
         parser.error(f"--perturb-episodes must be positive, got {ns.perturb_episodes}")
     if ns.seconds is not None and not 0 < ns.seconds <= MAX_EVAL_SECONDS:
         parser.error(f"--seconds must be in (0, {MAX_EVAL_SECONDS:.0f}], got {ns.seconds}")
-    for name in ("init_angle_deg", "init_rate_deg"):
+    for name in ("init_angle_deg", "init_rate_deg", "init_x_cm"):
         value = getattr(ns, name)
         if value is not None and not (math.isfinite(value) and value >= 0):
             parser.error(f"--{name.replace('_', '-')} must be >= 0, got {value}")

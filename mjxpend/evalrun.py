@@ -126,7 +126,7 @@ def eval_env(config: TrainConfig, ns: Any) -> envlib.EnvConfig:
         steps = horizon_steps(ns.seconds, control_dt)
     starts = {
         name: getattr(ns, name)
-        for name in ("init_angle_deg", "init_rate_deg")
+        for name in ("init_angle_deg", "init_rate_deg", "init_x_cm")
         if getattr(ns, name) is not None
     }
     if starts.get("init_angle_deg", 0.0) >= env.angle_limit_deg:
@@ -134,6 +134,11 @@ def eval_env(config: TrainConfig, ns: Any) -> envlib.EnvConfig:
         raise ConfigError(
             f"--init-angle-deg must be below the {env.angle_limit_deg:g} deg termination "
             f"tilt, got {starts['init_angle_deg']}"
+        )
+    if starts.get("init_x_cm", 0.0) >= env.x_limit_cm:
+        raise ConfigError(
+            f"--init-x-cm must be below the {env.x_limit_cm:g} cm termination "
+            f"displacement, got {starts['init_x_cm']}"
         )
     return dataclasses.replace(env, max_steps=steps, randomize=False, **starts)
 
@@ -149,7 +154,7 @@ def print_table(result: dict[str, Any]) -> None:
         (
             "starts",
             f"tilt U(±{result['init_angle_deg']:g}) deg, rate U(±{result['init_rate_deg']:g}) "
-            "deg/s",
+            f"deg/s, x U(±{result['init_x_cm']:g}) cm",
         ),
         ("horizon", f"{result['max_steps']} steps ({result['seconds']:g} s)"),
         ("mean length", f"{result['mean_length']:.1f} / {result['max_steps']}"),
@@ -302,6 +307,7 @@ def evaluate(target: Target, ns: Any) -> dict[str, Any]:
         "max_steps": cfg.env.max_steps,
         "init_angle_deg": cfg.env.init_angle_deg,
         "init_rate_deg": cfg.env.init_rate_deg,
+        "init_x_cm": cfg.env.init_x_cm,
         **summarize(res, float(params.control_dt)),
         "env": dataclasses.asdict(cfg.env),
         "rollout_s": rollout_s,

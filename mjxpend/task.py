@@ -56,6 +56,14 @@ class EnvConfig:
     init_rate_deg: float = dataclasses.field(
         default=2.0, metadata={"help": "start pole rate drawn from U(-r, r) [deg/s]"}
     )
+    init_x_cm: float = dataclasses.field(
+        default=0.0,
+        metadata={
+            "help": "start body displacement drawn from U(-a, a) [cm], feet where they "
+            "stood, so the outer x cells are visited (0: every start at the settled pose; "
+            "docs/robustness.md, 'Starts off centre')"
+        },
+    )
     angle_limit_deg: float = dataclasses.field(
         default=4.1, metadata={"help": "episode ends at |c| >= this [deg]"}
     )

@@ -256,6 +256,7 @@ def test_eval_horizon_and_starts(tmp_path: Path) -> None:
     result = json.loads(out.read_text())
     assert result["max_steps"] == 200 and result["seconds"] == pytest.approx(1.0)
     assert (result["init_angle_deg"], result["init_rate_deg"]) == (0.2, 0.5)
+    assert result["init_x_cm"] == 0.0 == result["env"]["init_x_cm"]  # the run's: centred
     assert result["env"]["max_steps"] == 200
     # The LQR holds such small starts: every episode lasts the horizon.
     assert result["success_rate"] == 1.0
@@ -271,6 +272,8 @@ def test_eval_horizon_and_starts(tmp_path: Path) -> None:
         (["--init-angle-deg", "-1"], "--init-angle-deg must be >= 0"),
         (["--init-rate-deg", "nan"], "--init-rate-deg must be >= 0"),
         (["--init-angle-deg", "4.1"], "below the 4.1 deg termination tilt"),
+        (["--init-x-cm", "-0.5"], "--init-x-cm must be >= 0"),
+        (["--init-x-cm", "4.2"], "below the 4.2 cm termination displacement"),
         (["--fill-visits", "-2"], "--fill-visits must be >= 0"),
         (["--seconds", "600", "--episodes", "1000"], "use fewer episodes or --seconds"),
     ],

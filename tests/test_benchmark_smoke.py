@@ -106,6 +106,21 @@ def test_sps_smoke(tmp_path: Path) -> None:
     assert batched["control_steps_per_s"] == max(r["control_steps_per_s"] for r in batched["runs"])
     assert result["native_batched_peer_control_steps_per_s"] == batched["control_steps_per_s"]
     assert _positive(result["ratio_train_vs_native_batched_peer"])
+    # The headline ratios come from the paired rounds: one call of each engine in turn.
+    paired = result["paired"]
+    assert paired["num_envs"] == 4 and paired["rounds"] == 2  # 2 x --repeats
+    assert paired["native_batched_peer_physics"] in ("data", "rollout")
+    assert sorted(paired["times_s"]) == ["native_batched_peer", "train", "train_one_core"]
+    assert all(len(t) == 2 and all(map(_positive, t)) for t in paired["times_s"].values())
+    t = paired["times_s"]
+    want = sorted(p / x for p, x in zip(t["native_batched_peer"], t["train"], strict=True))
+    assert paired["rounds_train_vs_native_batched_peer"] == pytest.approx(
+        [p / x for p, x in zip(t["native_batched_peer"], t["train"], strict=True)]
+    )
+    assert paired["ratio_train_vs_native_batched_peer"] == pytest.approx(sum(want) / 2)
+    for key in ("ratio_train_vs_native_batched_peer", "ratio_train_all_cores_vs_one"):
+        assert result[key] == paired[key] and _positive(result[key + "_blocks"])
+    assert "Paired rounds (2 rounds at 4 envs" in md.read_text()
     (ratio,) = result["ratios"]["per_num_envs"]
     assert all(_positive(ratio[k]) for k in ("train_vs_native_peer", "mjx_vs_rollout"))
     assert "ratio_train_vs_native_peer" in md.read_text()
@@ -353,3 +368,13 @@ def test_failing_starts_smoke(tmp_path: Path, tiny_run) -> None:
         assert len(res["failed"]) == round(3 * (1.0 - res["success_rate"]))
         assert all(0 < r["steps"] < 20 and abs(r["c0_deg"]) <= 1.0 for r in res["failed"])
     assert "starts failed by more than one controller" in proc.stdout
+
+
+@pytest.mark.parametrize("flags", [["--randomize"], ["--init-x-cm", "1"]])
+def test_native_peer_refuses_what_it_does_not_simulate(flags, capsys) -> None:
+    """The peer has no randomized physics nor off-centre starts: one line, exit 2."""
+    with pytest.raises(SystemExit) as exc:
+        peer.main(["--robot", "model1", *flags])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "centred starts only" in err[-1] and flags[0] in err[-1]

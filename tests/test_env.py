@@ -258,6 +258,49 @@ def test_reset_draws_within_start_range(params1, reset_jit) -> None:
     np.testing.assert_allclose(obs[:, 0], 0.0, atol=1e-6)
 
 
+def test_reset_off_centre_shifts_the_body_over_planted_feet(params1, reset_jit) -> None:
+    """--init-x-cm: x ~ U(±a), the controller starts from it, feet and tilt unchanged."""
+    assert params1.init_x is None  # the default traces none of it
+    shifted = params1.replace(init_x=jnp.float32(0.03))  # 3 cm
+    reset = jax.jit(envlib.reset)
+    keys = jax.random.split(jax.random.key(7), 64)
+    states = [reset(k, shifted) for k in keys]
+    x = np.array([float(s.obs[0]) for s in states])
+    assert np.all(np.abs(x) <= 0.03 + 1e-6) and x.std() > 0.3 * 0.03
+    centred = [reset_jit(k, params1) for k in keys[:4]]
+    mj = load_model("model1")
+    foot_ids = [mj.geom(f"{leg}_foot").id for leg in ("FL", "FR", "RL", "RR")]
+    feet = []
+    for s, c in zip(states[:4], centred, strict=True):
+        # The body command is the start's displacement, the joint targets its IK pose.
+        np.testing.assert_allclose(float(s.b_cmd), float(s.obs[0]), atol=1e-6)
+        want = controller.body_targets(s.b_cmd, params1.controller)
+        np.testing.assert_allclose(np.asarray(s.q_cmd), np.asarray(want), atol=1e-6)
+        # A key of its own: the pole starts as in the centred reset from the same key.
+        np.testing.assert_allclose(np.asarray(s.obs[2:]), np.asarray(c.obs[2:]), atol=1e-6)
+        for state in (s, c):
+            data = mujoco.MjData(mj)
+            data.qpos[:] = np.asarray(state.data.qpos)
+            mujoco.mj_kinematics(mj, data)
+            feet.append(data.geom_xpos[foot_ids].copy())  # (4, 3) [m]
+    for shifted_feet, centred_feet in zip(feet[::2], feet[1::2], strict=True):
+        np.testing.assert_allclose(shifted_feet, centred_feet, atol=1e-3)  # feet planted
+    # The shifted pose stands: native MuJoCo holds the body where it started for 0.25 s.
+    s = states[0]
+    data = mujoco.MjData(mj)
+    data.qpos[:] = np.asarray(s.data.qpos)
+    data.qvel[:] = 0.0
+    data.qvel[params1.pole_dof] = 0.0
+    data.qpos[params1.pole_qpos] = 0.0
+    data.ctrl[:] = np.asarray(s.data.ctrl)
+    for _ in range(50):
+        data.qpos[params1.pole_qpos] = 0.0  # the pole held, as settle() holds it
+        data.qvel[params1.pole_dof] = 0.0
+        mujoco.mj_step(mj, data)
+    x_end = data.qpos[params1.root_qpos] - float(params1.x0)
+    assert abs(x_end - float(s.obs[0])) < 2e-3
+
+
 @pytest.mark.parametrize("robot", ["model2"])
 def test_unknown_fields_do_not_leak(robot: str) -> None:
     """Params for another robot pick up that robot's geometry."""

@@ -107,6 +107,8 @@ def test_cli_smoke_writes_outputs(tmp_path) -> None:
         (["--fill-visits", "-1"], "--fill-visits must be >= 0"),
         (["--cut-steps", "0.5"], "--cut-steps must be 0 (off) or >= 1"),
         (["--cut-steps", "nan"], "--cut-steps must be 0 (off) or >= 1"),
+        (["--init-x-cm", "4.2"], "--init-x-cm must be in [0, --x-limit-cm 4.2)"),
+        (["--init-x-cm", "-1"], "--init-x-cm must be in [0, --x-limit-cm 4.2)"),
         (["--no-such-flag"], "unrecognized arguments"),
     ],
 )
