@@ -872,8 +872,9 @@ def main(argv: list[str] | None = None) -> int:
     log("native peer again")
     native_runs.append(bench_native_peer(env_config, args.native_steps, args.repeats))
     batched_runs += batched_round()
-    # The peer's backend that was fastest in its rounds above: favouring the peer.
-    peer_physics = max(batched_runs, key=lambda r: r["control_steps_per_s"])["physics"]
+    # As for the 1-env peer: the fastest backend and run is the peer, favouring it.
+    best_batched = max(batched_runs, key=lambda r: r["control_steps_per_s"])
+    peer_physics = best_batched["physics"]
     rounds = 2 * args.repeats
     log(f"paired rounds at {ref_n} envs: every core, one core, native peer ({peer_physics})")
     peer = batched_peer(env_config, ref_n, args.steps, peer_physics, batched_threads)
@@ -888,10 +889,7 @@ def main(argv: list[str] | None = None) -> int:
         "times_s": paired_times,
         **paired_ratios(paired_times),
     }
-    # As for the 1-env peer: the fastest backend and run is the peer, favouring it.
-    result["native_batched_peer"] = max(batched_runs, key=lambda r: r["control_steps_per_s"]) | {
-        "runs": batched_runs
-    }
+    result["native_batched_peer"] = best_batched | {"runs": batched_runs}
     # Measured before and after the MJX figures; the ratios use the faster peer, so
     # machine noise can only make MJX look worse.
     result["native_peer"] = max(native_runs, key=lambda r: r["control_steps_per_s"]) | {

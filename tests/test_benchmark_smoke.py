@@ -113,11 +113,9 @@ def test_sps_smoke(tmp_path: Path) -> None:
     assert sorted(paired["times_s"]) == ["native_batched_peer", "train", "train_one_core"]
     assert all(len(t) == 2 and all(map(_positive, t)) for t in paired["times_s"].values())
     t = paired["times_s"]
-    want = sorted(p / x for p, x in zip(t["native_batched_peer"], t["train"], strict=True))
-    assert paired["rounds_train_vs_native_batched_peer"] == pytest.approx(
-        [p / x for p, x in zip(t["native_batched_peer"], t["train"], strict=True)]
-    )
-    assert paired["ratio_train_vs_native_batched_peer"] == pytest.approx(sum(want) / 2)
+    rounds = [p / x for p, x in zip(t["native_batched_peer"], t["train"], strict=True)]
+    assert paired["rounds_train_vs_native_batched_peer"] == pytest.approx(rounds)
+    assert paired["ratio_train_vs_native_batched_peer"] == pytest.approx(sum(rounds) / 2)
     for key in ("ratio_train_vs_native_batched_peer", "ratio_train_all_cores_vs_one"):
         assert result[key] == paired[key] and _positive(result[key + "_blocks"])
     assert "Paired rounds (2 rounds at 4 envs" in md.read_text()

@@ -289,9 +289,6 @@ def test_reset_off_centre_shifts_the_body_over_planted_feet(params1, reset_jit) 
     s = states[0]
     data = mujoco.MjData(mj)
     data.qpos[:] = np.asarray(s.data.qpos)
-    data.qvel[:] = 0.0
-    data.qvel[params1.pole_dof] = 0.0
-    data.qpos[params1.pole_qpos] = 0.0
     data.ctrl[:] = np.asarray(s.data.ctrl)
     for _ in range(50):
         data.qpos[params1.pole_qpos] = 0.0  # the pole held, as settle() holds it
