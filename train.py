@@ -8,7 +8,7 @@ import sys
 
 
 def _stop(signum: int, frame: object) -> None:
-    # Until training installs its own handler (mjxpend.run.StopFlag) there is nothing to
+    # Until training installs its own handler (mjxpend.signals.StopFlag) there is nothing to
     # save: leave with the interrupted code, not a traceback from inside an import.
     raise SystemExit(130)
 

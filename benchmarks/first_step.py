@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     from mjxpend import cores
     from mjxpend.config import TrainConfig
     from mjxpend.env import EnvConfig
-    from mjxpend.run import make_programs
+    from mjxpend.programs import make_programs
 
     t_import = time.perf_counter()
     config = TrainConfig(

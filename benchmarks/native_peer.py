@@ -1,13 +1,14 @@
 """The peers a user would write instead of MJX: native MuJoCo stepped from Python.
 
 ``NativeTrainer`` is a numpy tabular Q-learner over ``num_envs`` native MuJoCo
-environments with the semantics of ``mjxpend.trainer``: the same body-shift controller
+environments with the semantics of ``mjxpend.trainer`` in its default configuration
+(the rival of ``train.py``'s defaults, nothing else): the same body-shift controller
 (leg IK, joint speed cap, target interpolation across substeps), observation,
-termination/truncation, fresh auto-reset, discretiser, epsilon-greedy, schedules,
-one- or n-step TD targets, ``--tables`` row offsets and the batched TD update
-(``qlearning.td_update``). Everything per step is numpy, vectorised across the envs;
-calling ``jax.numpy`` per step would make the peer slow for reasons a user would not
-accept. The physics runs on one of two backends:
+termination/truncation, fresh auto-reset, discretiser, epsilon-greedy, the exponential
+schedules, the n-step TD target, ``--tables`` row offsets, per-cell step sizes and the
+batched TD update (``qlearning.td_update``). Everything per step is numpy, vectorised
+across the envs; calling ``jax.numpy`` per step would make the peer slow for reasons a
+user would not accept. The physics runs on one of two backends:
 
 * ``DataPhysics``: one ``MjData`` per env, ``mj_step`` from Python, the envs split over
   a thread pool (MuJoCo releases the GIL inside ``mj_step``);
@@ -20,6 +21,9 @@ at the trainer's batch size is ``native_batched_peer``. ``tests/test_benchmark_s
 checks these ports against the JAX originals.
 
 python benchmarks/native_peer.py --robot model2 --seed 0 --physics rollout --json out.json
+
+Its command line takes the robot, the seed, the batch and the budget; any other
+``train.py`` flag is refused with one line (the peer trains the defaults only).
 """
 
 from __future__ import annotations
@@ -42,14 +46,20 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
-from mjxpend.choices import BATCH_UPDATES, TD_OPERATORS
-from mjxpend.cli import build_parser as train_parser
-from mjxpend.cli import config_from_args
-from mjxpend.config import PAPER_EPISODE_STEPS, TrainConfig, validate
+from mjxpend.choices import ROBOTS
+from mjxpend.cli import Parser, fail
+from mjxpend.config import (
+    PAPER_EPISODE_STEPS,
+    SOLVED_RETURN,
+    SOLVED_WINDOW,
+    ConfigError,
+    TrainConfig,
+    validate,
+)
 from mjxpend.controller import nominal_feet, stand_targets
 from mjxpend.env import EnvConfig, settle
+from mjxpend.loop import run_chunks
 from mjxpend.robot import leg_ik, load_model, read_geometry
-from mjxpend.trainer import mirror_rows
 
 PHYSICS: tuple[str, ...] = ("rollout", "data")
 
@@ -74,8 +84,6 @@ class PeerConsts:
     lower_len: float
     substeps: int
     max_steps: int
-    cut_prob: float  # per-step chance of a random cut past cut_after (0: off)
-    cut_after: int  # no cut before this step: the criterion's whole episode
     leg_ctrl: np.ndarray  # (12,) actuator ids
     root_qpos: int
     root_dof: int
@@ -83,12 +91,10 @@ class PeerConsts:
     pole_dof: int
 
     @classmethod
-    def from_model(
-        cls, mj_model: mujoco.MjModel, config: EnvConfig, cut_after: int = PAPER_EPISODE_STEPS
-    ) -> PeerConsts:
+    def from_model(cls, mj_model: mujoco.MjModel, config: EnvConfig) -> PeerConsts:
         """Settle the robot natively and collect the constants, as ``make_params`` does."""
         geom = read_geometry(mj_model)
-        settled = settle(mj_model, geom, config.settle_s)
+        settled = settle(mj_model, geom)
         return cls(
             init_qpos=settled.qpos.copy(),
             init_qvel=settled.qvel.copy(),
@@ -106,8 +112,6 @@ class PeerConsts:
             lower_len=geom.lower_len,
             substeps=config.substeps,
             max_steps=config.max_steps,
-            cut_prob=1.0 / config.cut_steps if config.cut_steps > 0 else 0.0,
-            cut_after=cut_after,
             leg_ctrl=np.asarray(geom.actuator_ids),
             root_qpos=geom.root_qpos_adr,
             root_dof=geom.root_dof_adr,
@@ -172,44 +176,18 @@ def discretize_np(obs: np.ndarray, bins: tuple[int, ...], ranges: np.ndarray) ->
     return cell @ strides
 
 
-def unit_schedule(shape: str, steps: int) -> Callable[[int], float]:
-    """Numpy port of ``trainer._shape``: a 1 -> 0 schedule over ``steps`` transitions."""
+def unit_schedule(steps: int) -> Callable[[int], float]:
+    """Numpy port of ``trainer._decay``: 1 -> 0 exponentially over ``steps`` transitions."""
     steps = max(int(steps), 1)
-    if shape == "linear":
-        return lambda t: 1.0 - min(max(t / steps, 0.0), 1.0)
-    if shape == "cosine":
-        return lambda t: 0.5 * (1.0 + math.cos(math.pi * min(t, steps) / steps))
     return lambda t: 0.01 ** (t / steps) if t < steps else 0.0
 
 
 def td_targets_np(
-    q: np.ndarray,
-    reward: np.ndarray,
-    next_state: np.ndarray,
-    terminated: np.ndarray,
-    gamma: float,
-    state: np.ndarray,
-    action: np.ndarray,
-    operator: str = "max",
-    beta: float = 0.0,
+    q: np.ndarray, reward: np.ndarray, next_state: np.ndarray, terminated: np.ndarray, gamma: float
 ) -> np.ndarray:
     """Numpy port of ``qlearning.td_targets``: one-step TD targets (B,)."""
-    if operator not in TD_OPERATORS:
-        raise ValueError(f"unknown TD operator {operator!r}; valid: {', '.join(TD_OPERATORS)}")
     bootstrap = q[next_state].max(axis=-1)  # (B,)
-    if operator == "consistent":
-        bootstrap = np.where(next_state == state, q[state, action], bootstrap)  # (B,)
-    target = reward + gamma * np.where(terminated, 0.0, bootstrap)  # (B,)
-    if operator == "advantage":
-        target = target - advantage_gap_np(q, state, action, beta)  # (B,)
-    return target
-
-
-def advantage_gap_np(
-    q: np.ndarray, state: np.ndarray, action: np.ndarray, beta: float
-) -> np.ndarray:
-    """Numpy port of ``qlearning.advantage_gap``: ``beta * (max_b Q(s, b) - Q(s, a))`` (B,)."""
-    return beta * (q[state].max(axis=-1) - q[state, action])
+    return reward + gamma * np.where(terminated, 0.0, bootstrap)  # (B,)
 
 
 def in_episode_np(done: np.ndarray) -> np.ndarray:
@@ -245,7 +223,6 @@ def td_update_np(
     target: np.ndarray,
     alpha: float,
     mask: np.ndarray | None = None,
-    mode: str = "sequential",
     visits: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Numpy port of ``qlearning.td_update``, in place on ``q``; (flat cells, counts) (U,).
@@ -265,12 +242,7 @@ def td_update_np(
         cells, inverse = np.unique(flat, return_inverse=True)  # (U,), (B,)
     delta_sum = np.bincount(inverse, weights=delta, minlength=cells.size)  # (U,)
     count = np.bincount(inverse, weights=mask.astype(np.float64), minlength=cells.size)  # (U,)
-    if mode == "sequential":
-        rate = 1.0 - (1.0 - alpha) ** count  # (U,), 0 where count == 0
-    elif mode == "mean":
-        rate = np.full(cells.shape, alpha)  # (U,)
-    else:
-        raise ValueError(f"unknown batch update mode {mode!r}; valid: {', '.join(BATCH_UPDATES)}")
+    rate = 1.0 - (1.0 - alpha) ** count  # (U,), 0 where count == 0
     if visits is not None:
         rate = np.maximum(rate, count / (visits.flat[cells] + 1.0 + count))  # (U,)
     q.flat[cells] += rate * delta_sum / np.maximum(count, 1.0)
@@ -495,9 +467,6 @@ class NativeEnvs:
         out = (np.abs(obs[:, 2]) >= k.angle_limit) | (np.abs(obs[:, 0]) >= k.x_limit)  # (B,)
         terminated = out | fault
         truncated = (self.t >= k.max_steps) & ~terminated
-        if k.cut_prob > 0:  # env.random_cut's rule, from numpy's stream
-            cut = self.rng.random(len(self.t)) < k.cut_prob  # (B,)
-            truncated |= cut & (self.t > k.cut_after) & ~terminated
         done = terminated | truncated
         tr = Transition(
             final_obs=obs,
@@ -526,7 +495,7 @@ class NativeTrainer:
     ) -> None:
         self.config = validate(config)
         self.model = load_model(config.robot)
-        self.k = PeerConsts.from_model(self.model, config.env, config.criterion_steps)
+        self.k = PeerConsts.from_model(self.model, config.env)
         self.rng = np.random.default_rng(config.seed if seed is None else seed)
         b = config.num_envs
         self.envs = NativeEnvs(self.model, self.k, b, self.rng, physics, threads)
@@ -536,8 +505,8 @@ class NativeTrainer:
         self.table_offset = (np.arange(b) // (b // config.tables)) * config.n_states  # (B,)
         self.q = np.full((config.table_rows, 2), config.q_start)  # (K * S, 2)
         self.visits = np.zeros((config.table_rows, 2), np.int64)  # (K * S, 2)
-        self.eps_shape = unit_schedule(config.schedule, config.eps_decay_steps)
-        self.alpha_shape = unit_schedule(config.schedule, config.alpha_decay_steps)
+        self.eps_shape = unit_schedule(config.eps_decay_steps)
+        self.alpha_shape = unit_schedule(config.alpha_decay_steps)
         n = config.n_step
         # The last n transitions per env, oldest first (trainer.History); n = 1: none.
         self.history: dict[str, np.ndarray] | None = None
@@ -556,7 +525,7 @@ class NativeTrainer:
         self.env_steps = 0
         self.episodes = 0
         self.physics_faults = 0
-        self.recent: collections.deque[float] = collections.deque(maxlen=config.solved_window)
+        self.recent: collections.deque[float] = collections.deque(maxlen=SOLVED_WINDOW)
         self.solved_at_episode = -1
         self.solved_at_step = -1
 
@@ -577,58 +546,23 @@ class NativeTrainer:
     def targets(
         self, s: np.ndarray, actions: np.ndarray, tr: Transition, s_next: np.ndarray
     ) -> tuple[np.ndarray, ...]:
-        """(states, actions, TD targets, keep) this step learns, as ``batch_targets``.
-
-        (B,) each; (2B,) with ``--mirror-updates``, the mirror twins after the batch
-        (``trainer.mirrored_targets``).
-        """
+        """(states, actions, TD targets, keep) (B,) each this step learns, as ``batch_targets``."""
         h = self.history
         if h is None:
-            batch = self._one_step(s, actions, tr, s_next)
-        else:
-            done = tr.terminated | tr.truncated
-            new = (s, actions, tr.reward, tr.terminated, done, s_next, tr.fault)
-            for name, x in zip(h, new, strict=True):
-                h[name][:-1] = h[name][1:]  # drop the oldest, append the newest
-                h[name][-1] = x
-            batch = self._window(h)
-        if not self.config.mirror_updates:
-            return batch
-        n = self.config.n_states
-        if h is None:
-            twin = self._one_step(mirror_rows(s, n), 1 - actions, tr, mirror_rows(s_next, n))
-        else:
-            seen = {
-                "state": mirror_rows(h["state"], n),
-                "next_state": mirror_rows(h["next_state"], n),
-            }
-            twin = self._window({**h, **seen, "action": 1 - h["action"]})
-        return tuple(np.concatenate([a, b]) for a, b in zip(batch, twin, strict=True))
-
-    def _one_step(
-        self, s: np.ndarray, actions: np.ndarray, tr: Transition, s_next: np.ndarray
-    ) -> tuple[np.ndarray, ...]:
-        cfg = self.config
-        target = td_targets_np(
-            self.q,
-            tr.reward,
-            s_next,
-            tr.terminated,
-            cfg.gamma,
-            s,
-            actions,
-            operator=cfg.td_operator,
-            beta=cfg.al_beta,
-        )
-        return s, actions, target, ~tr.fault
+            target = td_targets_np(self.q, tr.reward, s_next, tr.terminated, self.config.gamma)
+            return s, actions, target, ~tr.fault
+        done = tr.terminated | tr.truncated
+        new = (s, actions, tr.reward, tr.terminated, done, s_next, tr.fault)
+        for name, x in zip(h, new, strict=True):
+            h[name][:-1] = h[name][1:]  # drop the oldest, append the newest
+            h[name][-1] = x
+        return self._window(h)
 
     def _window(self, h: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
         cfg = self.config
         target = nstep_targets_np(
             self.q, h["reward"], h["terminated"], h["done"], h["next_state"], cfg.gamma
         )
-        if cfg.td_operator == "advantage":
-            target = target - advantage_gap_np(self.q, h["state"][0], h["action"][0], cfg.al_beta)
         # The oldest transition learns once the window is full, unless a physics fault
         # lies inside its episode's part of the window.
         faulty = np.any(h["fault"] & in_episode_np(h["done"]), axis=0)  # (B,)
@@ -654,7 +588,6 @@ class NativeTrainer:
             target,
             alpha,
             mask=keep,
-            mode=cfg.batch_update,
             visits=self.visits if cfg.count_alpha else None,
         )
         self.visits.flat[cells] += count
@@ -664,7 +597,7 @@ class NativeTrainer:
         done = (tr.terminated | tr.truncated).nonzero()[0]  # env order, as update_recent
         if done.size:
             returns = criterion_return_np(
-                tr.episode_length[done], tr.terminated[done], cfg.criterion_steps
+                tr.episode_length[done], tr.terminated[done], PAPER_EPISODE_STEPS
             )
             for ret in returns:
                 self._finish_episode(float(ret))
@@ -673,11 +606,10 @@ class NativeTrainer:
     def _finish_episode(self, ret: float) -> None:
         self.episodes += 1
         self.recent.append(ret)
-        window = self.config.solved_window
         if (
             self.solved_at_episode < 0
-            and len(self.recent) == window
-            and sum(self.recent) >= self.config.solved_return * window
+            and len(self.recent) == SOLVED_WINDOW
+            and sum(self.recent) >= SOLVED_RETURN * SOLVED_WINDOW
         ):
             self.solved_at_episode = self.episodes
             # The trainer stamps the env steps after the batched step that solved it.
@@ -699,17 +631,40 @@ class NativeTrainer:
 
 
 class NativePeer(NativeTrainer):
-    """One native env, ``mj_step`` in the calling thread, one table, one-step TD, one
-    update per transition (no ``--mirror-updates``)."""
+    """One native env, ``mj_step`` in the calling thread, one table, one-step TD."""
 
     def __init__(self, config: TrainConfig, seed: int = 0) -> None:
-        one = dataclasses.replace(config, num_envs=1, tables=1, n_step=1, mirror_updates=False)
+        one = dataclasses.replace(config, num_envs=1, tables=1, n_step=1)
         super().__init__(one, physics="data", threads=1, seed=seed)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """``train.py``'s flags (the same config) plus the peer's physics and output."""
-    p = train_parser("native_peer.py", "Train the batched native peer until solved.")
+# The flags of the peer: what a benchmark varies; everything else is train.py's default.
+PEER_FLAGS: tuple[str, ...] = ("--robot", "--seed", "--num-envs", "--total-steps")
+
+
+class PeerParser(Parser):
+    """The peer's flags; any other (a ``train.py`` flag included) is one line, exit 2."""
+
+    def parse_args(self, args: Any = None, namespace: Any = None) -> argparse.Namespace:
+        """Parse, refusing every flag the peer does not take."""
+        ns, extra = self.parse_known_args(args, namespace)
+        if extra:
+            self.error(
+                f"the native peer trains train.py's default configuration only; it does not "
+                f"take {' '.join(extra)} (its flags: {', '.join(PEER_FLAGS)}, --physics, "
+                "--threads, --json)"
+            )
+        return ns
+
+
+def build_parser() -> PeerParser:
+    """The peer's command line: the robot, the seed, the batch, the budget, its physics."""
+    default = TrainConfig()
+    p = PeerParser(prog="native_peer.py", description="Train the batched native peer until solved.")
+    p.add_argument("--robot", choices=ROBOTS, default=default.robot)
+    p.add_argument("--seed", type=int, default=default.seed)
+    p.add_argument("--num-envs", type=int, default=default.num_envs)
+    p.add_argument("--total-steps", type=int, default=default.total_steps)
     p.add_argument("--physics", choices=PHYSICS, default="rollout")
     p.add_argument("--threads", type=int, default=2, help="physics threads (default 2)")
     p.add_argument("--json", default=None, help="write the result JSON here")
@@ -717,31 +672,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Train ``NativeTrainer`` on a ``train.py`` config, stop when solved; print the result."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Train ``NativeTrainer`` on the default config, stop when solved; print the result."""
+    args = build_parser().parse_args(argv)
     extra = {k: vars(args).pop(k) for k in ("physics", "threads", "json")}
-    config = validate(config_from_args(args))
-    unsupported = [
-        flag
-        for flag, on in (
-            ("--randomize", config.env.randomize),
-            ("--init-x-cm", config.env.init_x_cm),
+    try:
+        env = EnvConfig(robot=args.robot)
+        config = validate(
+            TrainConfig(
+                env=env, seed=args.seed, num_envs=args.num_envs, total_steps=args.total_steps
+            )
         )
-        if on
-    ]
-    if unsupported:
-        parser.error(
-            "the native peer steps the nominal robot from centred starts only; drop "
-            + ", ".join(unsupported)
-        )
+    except ConfigError as err:
+        fail(str(err))
     trainer = NativeTrainer(config, physics=extra["physics"], threads=extra["threads"])
     iterations = config.num_chunks * config.chunk_iters
     t0 = time.perf_counter()
-    for _ in range(config.num_chunks):
-        trainer.run(config.chunk_iters, stop_when_solved=True)
-        if trainer.solved:
-            break
+
+    def chunk(t: NativeTrainer, _: Any) -> tuple[NativeTrainer, int]:
+        return t, t.run(config.chunk_iters, stop_when_solved=True)
+
+    run_chunks(chunk, trainer, None, range(config.num_chunks), is_final=lambda t: t.solved)
     wall = time.perf_counter() - t0
     result: dict[str, Any] = {
         "robot": config.robot,

@@ -19,6 +19,9 @@ Measured side by side in one run, on the same robot MJCF and physics options:
    sides of every ratio.
 
 python benchmarks/sps.py --json out.json --md out.md --plot out.png
+
+This file measures; ``sps_report.py`` renders the markdown and the plot, also of a saved
+JSON (``python benchmarks/sps_report.py out.json --md out.md --plot out.png``).
 """
 
 from __future__ import annotations
@@ -43,16 +46,18 @@ import jax.numpy as jnp
 import mujoco
 import mujoco.rollout
 import numpy as np
+import sps_report
 from mujoco import mjx
 from native_peer import PHYSICS, NativePeer, NativeTrainer, PeerConsts, torso_pitch_np
+from sps_report import by_n
 
 from mjxpend import cores
 from mjxpend import env as envlib
 from mjxpend.choices import ROBOTS
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig, EnvParams
+from mjxpend.programs import make_programs
 from mjxpend.robot import load_model
-from mjxpend.run import make_programs
 
 HERE = Path(__file__).resolve().parent
 
@@ -280,7 +285,9 @@ def bench_native_peer(env_config: EnvConfig, steps: int, repeats: int) -> dict[s
     }
 
 
-def batched_peer(env_config: EnvConfig, n: int, steps: int, physics: str, threads: int) -> Any:
+def batched_peer(
+    env_config: EnvConfig, n: int, steps: int, physics: str, threads: int
+) -> NativeTrainer:
     """The batched native trainer (``NativeTrainer``) on ``n`` envs with ``train[]``'s config."""
     config = TrainConfig(env=env_config, num_envs=n, chunk_iters=steps)
     if n % config.tables:
@@ -399,7 +406,9 @@ def bench_rollout(
     }
 
 
-def first_step(robot: str, n: int, steps: int, cache_dir: str | None, timeout: float) -> dict:
+def first_step(
+    robot: str, n: int, steps: int, cache_dir: str | None, timeout: float
+) -> dict[str, Any]:
     """Run ``first_step.py`` in a fresh interpreter; its phase timings plus outer wall time."""
     cmd = [
         sys.executable,
@@ -457,21 +466,17 @@ def bench_time_to_solve(num_envs: int, extra: list[str], timeout: float) -> dict
     return out
 
 
-def _by_n(rows: list[dict[str, Any]], n: int) -> dict[str, Any] | None:
-    return next((r for r in rows if r["num_envs"] == n), None)
-
-
 def ratios(result: dict[str, Any], ref_n: int) -> dict[str, Any]:
     """Per-batch-size ratios to the native peer / rollout, and the two headline ratios."""
     native = result["native_peer"]["control_steps_per_s"]
     per_n = []
     for n in result["settings"]["num_envs"]:
-        train = _by_n(result["train"], n)
-        one_core = _by_n(result.get("train_one_core", []), n)
-        phys = _by_n(result["mjx_physics"], n)
-        ctrl = _by_n(result["mjx_control"], n)
-        roll = _by_n(result["rollout"], n)
-        procs = _by_n(result.get("mjx_physics_procs", []), n)
+        train = by_n(result["train"], n)
+        one_core = by_n(result.get("train_one_core", []), n)
+        phys = by_n(result["mjx_physics"], n)
+        ctrl = by_n(result["mjx_control"], n)
+        roll = by_n(result["rollout"], n)
+        procs = by_n(result.get("mjx_physics_procs", []), n)
         per_n.append(
             {
                 "num_envs": n,
@@ -486,233 +491,18 @@ def ratios(result: dict[str, Any], ref_n: int) -> dict[str, Any]:
                 else procs["physics_steps_per_s"] / roll["physics_steps_per_s"],
             }
         )
-    ref = _by_n(per_n, ref_n)
+    ref = by_n(per_n, ref_n)
     batched = result["native_batched_peer"]["control_steps_per_s"]
     return {
         "per_num_envs": per_n,
         "ratio_num_envs": ref_n,
         "ratio_train_vs_native_peer": ref["train_vs_native_peer"],
         "ratio_train_all_cores_vs_one": ref["train_all_cores_vs_one"],
-        "ratio_train_vs_native_batched_peer": _by_n(result["train"], ref_n)["control_steps_per_s"]
+        "ratio_train_vs_native_batched_peer": by_n(result["train"], ref_n)["control_steps_per_s"]
         / batched,
         "ratio_mjx_vs_rollout": ref["mjx_vs_rollout"],
         "ratio_mjx_procs_vs_rollout": ref["mjx_procs_vs_rollout"],
     }
-
-
-def _group_physics(runs: list[dict[str, Any]]) -> list[tuple[str, list[dict[str, Any]]]]:
-    """The batched peer's runs grouped by physics backend, in first-seen order."""
-    kinds = list(dict.fromkeys(r["physics"] for r in runs))
-    return [(k, [r for r in runs if r["physics"] == k]) for k in kinds]
-
-
-def _rate(rows: list[dict[str, Any]], n: int) -> float | None:
-    """Control steps per second of the row for ``n`` envs, if measured."""
-    row = _by_n(rows, n)
-    return None if row is None else row["control_steps_per_s"]
-
-
-def to_markdown(result: dict[str, Any]) -> str:
-    """The benchmark as markdown tables."""
-    s = result["settings"]
-    rows = []
-    for n in s["num_envs"]:
-        phys, ctrl = _by_n(result["mjx_physics"], n), _by_n(result["mjx_control"], n)
-        train, roll = _by_n(result["train"], n), _by_n(result["rollout"], n)
-        ratio = _by_n(result["ratios"]["per_num_envs"], n)
-        procs = _by_n(result.get("mjx_physics_procs", []), n)
-        rows.append(
-            [
-                str(n),
-                common.fmt(phys["physics_steps_per_s"]),
-                common.fmt(None if procs is None else procs["physics_steps_per_s"]),
-                common.fmt(roll["physics_steps_per_s"]),
-                common.fmt(ctrl["control_steps_per_s"]),
-                common.fmt(train["control_steps_per_s"]),
-                common.fmt(_rate(result.get("train_one_core", []), n)),
-                common.fmt(ratio["train_all_cores_vs_one"], 2),
-                common.fmt(ratio["train_vs_native_peer"], 2),
-                common.fmt(ratio["mjx_vs_rollout"], 2),
-                common.fmt(ratio["mjx_procs_vs_rollout"], 2),
-                common.fmt(train["compile_s"], 1),
-            ]
-        )
-    header = [
-        "num envs",
-        "MJX physics steps/s",
-        f"MJX physics, {s['procs']} processes",
-        f"rollout ({s['rollout_threads']} thr) physics steps/s",
-        "MJX env control steps/s",
-        "train control steps/s (every core)",
-        "train, one core",
-        "every core / one",
-        "train / native peer",
-        "MJX / rollout",
-        f"MJX {s['procs']} proc / rollout",
-        "train compile s",
-    ]
-    native = result["native_peer"]
-    fs = result.get("first_step")
-    parts = [
-        f"# mjxpend CPU benchmark ({s['robot']})",
-        "",
-        common.machine_md(result["machine"]),
-        "",
-        f"Control step = {s['substeps']} physics steps of {s['timestep_s'] * 1e3:g} ms; "
-        f"{s['steps']} control steps per timed call; median of {s['repeats']} repeats "
-        "after one warm-up call.",
-        "",
-        common.md_table(header, rows),
-        "",
-        f"Native peer (mj_step + numpy Q-learning, 1 env): "
-        f"{common.fmt(native['control_steps_per_s'])} control steps/s "
-        f"({common.fmt(native['physics_steps_per_s'])} physics steps/s).",
-        "",
-        "Native batched peer (NativeTrainer, numpy Q-learning, the training step's config), "
-        f"{result['native_batched_peer']['num_envs']} envs:",
-        "",
-        common.md_table(
-            ["physics", "threads", "control steps/s (each run)", "best"],
-            [
-                [
-                    physics,
-                    str(runs[0]["threads"]),
-                    ", ".join(common.fmt(r["control_steps_per_s"]) for r in runs),
-                    common.fmt(max(r["control_steps_per_s"] for r in runs)),
-                ]
-                for physics, runs in _group_physics(result["native_batched_peer"]["runs"])
-            ],
-        ),
-        "",
-        f"**ratio_train_vs_native_peer** ({result['ratio_num_envs']} envs): "
-        f"{result['ratio_train_vs_native_peer']:.2f}  ",
-        f"**ratio_train_vs_native_batched_peer** ({result['ratio_num_envs']} envs, paired): "
-        f"{result['ratio_train_vs_native_batched_peer']:.2f} (separate blocks: "
-        f"{result['ratio_train_vs_native_batched_peer_blocks']:.2f})  ",
-        f"**ratio_train_all_cores_vs_one** ({result['ratio_num_envs']} envs, paired): "
-        f"{common.fmt(result.get('ratio_train_all_cores_vs_one'), 2)} (separate blocks: "
-        f"{common.fmt(result.get('ratio_train_all_cores_vs_one_blocks'), 2)})  ",
-        f"**ratio_mjx_vs_rollout** ({result['ratio_num_envs']} envs): "
-        f"{result['ratio_mjx_vs_rollout']:.2f}  ",
-        f"**ratio_mjx_procs_vs_rollout** ({result['ratio_num_envs']} envs, "
-        f"{s['procs']} processes): {common.fmt(result['ratio_mjx_procs_vs_rollout'], 2)}",
-    ]
-    paired = result["paired"]
-    parts += [
-        "",
-        f"Paired rounds ({paired['rounds']} rounds at {paired['num_envs']} envs, one call of "
-        f"{paired['steps_per_call']} steps of each engine per round, in turn; the native "
-        f"peer on `{paired['native_batched_peer_physics']}`): each headline ratio is the "
-        "median of its per-round ratios.",
-        "",
-        common.md_table(
-            ["ratio", "median", "lowest round", "highest round"],
-            [
-                [name, f"{paired[name]:.2f}", f"{min(rounds):.2f}", f"{max(rounds):.2f}"]
-                for name, rounds in (
-                    (key, paired["rounds_" + key.removeprefix("ratio_")])
-                    for key in (
-                        "ratio_train_vs_native_batched_peer",
-                        "ratio_train_all_cores_vs_one",
-                    )
-                )
-            ],
-        ),
-    ]
-    if fs:
-        fs_rows = [
-            [
-                mode,
-                common.fmt(fs[mode]["import_s"], 1),
-                common.fmt(fs[mode]["lower_s"], 1),
-                common.fmt(fs[mode]["compile_s"], 1),
-                common.fmt(fs[mode]["to_first_step_s"], 1),
-                common.fmt(fs[mode]["process_wall_s"], 1),
-            ]
-            for mode in ("no_cache", "cache_cold", "cache_warm")
-        ]
-        parts += [
-            "",
-            f"## Time to first training step ({fs['num_envs']} envs, fresh process)",
-            "",
-            common.md_table(
-                ["cache", "import s", "lower s", "compile s", "to first step s", "process s"],
-                fs_rows,
-            ),
-        ]
-    tts = result.get("time_to_solve")
-    if tts:
-        tts_rows = [
-            [
-                robot,
-                str(tts[robot]["solved"]),
-                common.fmt(tts[robot]["solved_wall_s"], 1),
-                common.fmt(tts[robot]["compile_s"], 1),
-                common.fmt(tts[robot]["wall_s"], 1),
-            ]
-            for robot in ROBOTS
-        ]
-        parts += [
-            "",
-            f"## Time to solve (train.py, {tts['num_envs']} envs)",
-            "",
-            common.md_table(["robot", "solved", "solved wall s", "compile s", "wall s"], tts_rows),
-        ]
-    return "\n".join(parts) + "\n"
-
-
-def plot(result: dict[str, Any], path: str) -> None:
-    """PNG: physics and control steps/s versus number of envs, one line per engine."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ns = result["settings"]["num_envs"]
-    fig, (ax_p, ax_c) = plt.subplots(1, 2, figsize=(11, 4.2))
-    thr = result["settings"]["rollout_threads"]
-    # (label, rows, marker style, colour); one colour per engine across both panels.
-    series_p = [
-        ("MJX mjx.step", result["mjx_physics"], "o-", "C0"),
-        (
-            f"MJX mjx.step, {result['settings']['procs']} processes",
-            result.get("mjx_physics_procs", []),
-            "o--",
-            "C4",
-        ),
-        ("MJX env.step", result["mjx_control"], "s-", "C1"),
-        (f"mujoco.rollout ({thr} thr)", result["rollout"], "^-", "C2"),
-    ]
-    series_c = [
-        ("MJX env.step", result["mjx_control"], "s-", "C1"),
-        ("training step (every core)", result["train"], "D-", "C3"),
-        ("training step, one core", result.get("train_one_core", []), "d--", "C3"),
-    ]
-    for ax, series, unit in ((ax_p, series_p, "physics"), (ax_c, series_c, "control")):
-        for label, rows, style, colour in series:
-            pts = [(n, _by_n(rows, n)) for n in ns]
-            pts = [(n, row[f"{unit}_steps_per_s"]) for n, row in pts if row is not None]
-            if pts:
-                ax.plot(*zip(*pts, strict=True), style, color=colour, label=label)
-    native = result["native_peer"]
-    ax_p.axhline(native["physics_steps_per_s"], ls="--", c="k", label="native peer (1 env)")
-    ax_c.axhline(native["control_steps_per_s"], ls="--", c="k", label="native peer (1 env)")
-    nb = result["native_batched_peer"]
-    label = f"native batched peer ({nb['physics']}, {nb['threads']} thr)"
-    for ax, unit in ((ax_p, "physics"), (ax_c, "control")):
-        ax.plot([nb["num_envs"]], [nb[f"{unit}_steps_per_s"]], "kP", ms=9, label=label)
-    for ax, title in ((ax_p, "physics steps/s"), (ax_c, "control steps/s")):
-        ax.set_xscale("log", base=2)
-        ax.set_yscale("log")
-        ax.set_xlabel("num envs")
-        ax.set_title(title)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle(f"mjxpend CPU benchmark, {result['settings']['robot']}, {common.cpu_model()}")
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -777,9 +567,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run every engine at every batch size and write JSON / markdown / plot."""
-    args = build_parser().parse_args(argv)
+@dataclasses.dataclass
+class Run:
+    """One benchmark run: its command line resolved, the model, and the log's clock."""
+
+    args: argparse.Namespace
+    num_envs: list[int]  # the batch sizes, sorted
+    ref_n: int  # the batch size of the headline ratios
+    batched_physics: list[str]  # the batched peer's backends, the fastest reported
+    batched_threads: int
+    env_config: EnvConfig
+    mj_model: mujoco.MjModel
+    params: EnvParams
+    consts: PeerConsts
+    t0: float
+
+    def log(self, msg: str) -> None:
+        """One progress line on stderr, stamped with the seconds since the start."""
+        print(f"[{time.perf_counter() - self.t0:7.1f}s] {msg}", file=sys.stderr, flush=True)
+
+
+def start_run(args: argparse.Namespace) -> Run:
+    """Check the command line, keep JAX's caches off, ask for the cores, load the robot."""
     if args.steps <= 0 or args.repeats <= 0 or args.native_steps <= 0:
         raise SystemExit("--steps, --repeats and --native-steps must be positive")
     batched_physics = [p for p in args.native_batched_physics.split(",") if p]
@@ -793,162 +602,206 @@ def main(argv: list[str] | None = None) -> int:
     common.set_persistent_cache(None)
     # The host devices train.py's default uses, before anything starts JAX.
     env_config = EnvConfig(robot=args.robot)
-    default = train_config(env_config, ref_n, 1, devices=0)
-    cores.request_host_devices(default)
+    cores.request_host_devices(train_config(env_config, ref_n, 1, devices=0))
     mj_model = load_model(args.robot)
-    opt = mj_model.opt
-    result: dict[str, Any] = {
-        "machine": common.machine_info(),
-        "settings": {
-            "robot": args.robot,
-            "num_envs": ns,
-            "steps": args.steps,
-            "repeats": args.repeats,
-            "native_steps": args.native_steps,
-            "rollout_threads": args.rollout_threads,
-            "native_batched_physics": batched_physics,
-            "native_batched_threads": args.native_batched_threads or args.rollout_threads,
-            "procs": args.procs,
-            "substeps": env_config.substeps,
-            "timestep_s": float(opt.timestep),
-            "solver": mujoco.mjtSolver(opt.solver).name,
-            "iterations": int(opt.iterations),
-            "ls_iterations": int(opt.ls_iterations),
-            "cone": mujoco.mjtCone(opt.cone).name,
-            "integrator": mujoco.mjtIntegrator(opt.integrator).name,
-        },
+    t0 = time.perf_counter()
+    return Run(
+        args=args,
+        num_envs=ns,
+        ref_n=ref_n,
+        batched_physics=batched_physics,
+        batched_threads=args.native_batched_threads or args.rollout_threads,
+        env_config=env_config,
+        mj_model=mj_model,
+        params=envlib.make_params(env_config, mj_model),
+        consts=PeerConsts.from_model(mj_model, env_config),
+        t0=t0,
+    )
+
+
+def run_settings(run: Run) -> dict[str, Any]:
+    """What the run measured with: its flags and the physics options of the MJCF."""
+    args, opt = run.args, run.mj_model.opt
+    return {
+        "robot": args.robot,
+        "num_envs": run.num_envs,
+        "steps": args.steps,
+        "repeats": args.repeats,
+        "native_steps": args.native_steps,
+        "rollout_threads": args.rollout_threads,
+        "native_batched_physics": run.batched_physics,
+        "native_batched_threads": run.batched_threads,
+        "procs": args.procs,
+        "substeps": run.env_config.substeps,
+        "timestep_s": float(opt.timestep),
+        "solver": mujoco.mjtSolver(opt.solver).name,
+        "iterations": int(opt.iterations),
+        "ls_iterations": int(opt.ls_iterations),
+        "cone": mujoco.mjtCone(opt.cone).name,
+        "integrator": mujoco.mjtIntegrator(opt.integrator).name,
     }
-    t_total = time.perf_counter()
-    params = envlib.make_params(env_config, mj_model)
-    consts = PeerConsts.from_model(mj_model, env_config)
 
-    def log(msg: str) -> None:
-        print(f"[{time.perf_counter() - t_total:7.1f}s] {msg}", file=sys.stderr, flush=True)
 
-    log("native peer")
-    native_runs = [bench_native_peer(env_config, args.native_steps, args.repeats)]
-    batched_threads = args.native_batched_threads or args.rollout_threads
-
-    def batched_round() -> list[dict[str, Any]]:
-        out = []
-        for physics in batched_physics:
-            log(f"native batched peer ({physics}, {ref_n} envs)")
-            out.append(
-                bench_native_batched_peer(
-                    env_config, ref_n, args.steps, args.repeats, physics, batched_threads
-                )
+def measure_batched_peers(run: Run) -> list[dict[str, Any]]:
+    """One block of ``bench_native_batched_peer`` per backend, at the ratio batch size."""
+    out = []
+    for physics in run.batched_physics:
+        run.log(f"native batched peer ({physics}, {run.ref_n} envs)")
+        out.append(
+            bench_native_batched_peer(
+                run.env_config,
+                run.ref_n,
+                run.args.steps,
+                run.args.repeats,
+                physics,
+                run.batched_threads,
             )
-        return out
-
-    batched_runs = batched_round()
-    paired_programs: dict[str, Callable[[], None]] = {}  # the trainers at ref_n
-    keys = ("mjx_physics", "mjx_physics_procs", "mjx_control", "train", "train_one_core", "rollout")
-    for key in keys:
-        result[key] = []
-    for n in ns:
-        log(f"{n} envs: rollout")
-        result["rollout"].append(
-            bench_rollout(mj_model, consts, n, args.steps, args.rollout_threads, args.repeats)
         )
-        log(f"{n} envs: MJX physics")
-        result["mjx_physics"].append(bench_mjx_physics(params, n, args.steps, args.repeats))
+    return out
+
+
+SWEPT = ("mjx_physics", "mjx_physics_procs", "mjx_control", "train", "train_one_core", "rollout")
+
+
+def measure_sweep(run: Run, result: dict[str, Any]) -> dict[str, Callable[[], None]]:
+    """Every MJX engine and ``rollout`` at every batch size, into ``result[SWEPT key]``.
+
+    Returns the two trainers at the ratio batch size, compiled, for the paired rounds.
+    """
+    args, params = run.args, run.params
+    steps, repeats = args.steps, args.repeats
+    for key in SWEPT:
+        result[key] = []
+    paired: dict[str, Callable[[], None]] = {}
+    for n in run.num_envs:
+        run.log(f"{n} envs: rollout")
+        row = bench_rollout(run.mj_model, run.consts, n, steps, args.rollout_threads, repeats)
+        result["rollout"].append(row)
+        run.log(f"{n} envs: MJX physics")
+        result["mjx_physics"].append(bench_mjx_physics(params, n, steps, repeats))
         if args.procs >= 2 and n % args.procs == 0:
-            log(f"{n} envs: MJX physics, {args.procs} processes")
+            run.log(f"{n} envs: MJX physics, {args.procs} processes")
             result["mjx_physics_procs"].append(
-                bench_mjx_processes(
-                    args.robot, n, args.steps, args.repeats, args.procs, args.worker_timeout
-                )
+                bench_mjx_processes(args.robot, n, steps, repeats, args.procs, args.worker_timeout)
             )
-        log(f"{n} envs: MJX control")
-        result["mjx_control"].append(bench_mjx_control(params, n, args.steps, args.repeats))
-        log(f"{n} envs: training step (every core, as train.py)")
-        row, every_core = bench_train(params, env_config, n, args.steps, args.repeats)
+        run.log(f"{n} envs: MJX control")
+        result["mjx_control"].append(bench_mjx_control(params, n, steps, repeats))
+        run.log(f"{n} envs: training step (every core, as train.py)")
+        row, every_core = bench_train(params, run.env_config, n, steps, repeats)
         result["train"].append(row)
-        log(f"{n} envs: training step held to one core (--devices 1)")
-        row, one_core = bench_train(params, env_config, n, args.steps, args.repeats, devices=1)
+        run.log(f"{n} envs: training step held to one core (--devices 1)")
+        row, one_core = bench_train(params, run.env_config, n, steps, repeats, devices=1)
         result["train_one_core"].append(row)
-        if n == ref_n:
-            paired_programs = {"train": every_core.call, "train_one_core": one_core.call}
-    log("native peer again")
-    native_runs.append(bench_native_peer(env_config, args.native_steps, args.repeats))
-    batched_runs += batched_round()
-    # As for the 1-env peer: the fastest backend and run is the peer, favouring it.
-    best_batched = max(batched_runs, key=lambda r: r["control_steps_per_s"])
-    peer_physics = best_batched["physics"]
-    rounds = 2 * args.repeats
-    log(f"paired rounds at {ref_n} envs: every core, one core, native peer ({peer_physics})")
-    peer = batched_peer(env_config, ref_n, args.steps, peer_physics, batched_threads)
-    paired_calls = {**paired_programs, "native_batched_peer": lambda: peer.run(args.steps)}
-    paired_times = bench_paired(paired_calls, rounds)
-    result["paired"] = {
-        "num_envs": ref_n,
-        "steps_per_call": args.steps,
+        if n == run.ref_n:
+            paired = {"train": every_core.call, "train_one_core": one_core.call}
+    return paired
+
+
+def measure_paired(
+    run: Run, programs: dict[str, Callable[[], None]], peer_physics: str
+) -> dict[str, Any]:
+    """The paired rounds of the two trainers and the batched peer on ``peer_physics``."""
+    rounds = 2 * run.args.repeats
+    run.log(
+        f"paired rounds at {run.ref_n} envs: every core, one core, native peer ({peer_physics})"
+    )
+    steps = run.args.steps
+    peer = batched_peer(run.env_config, run.ref_n, steps, peer_physics, run.batched_threads)
+    times = bench_paired({**programs, "native_batched_peer": lambda: peer.run(steps)}, rounds)
+    return {
+        "num_envs": run.ref_n,
+        "steps_per_call": steps,
         "rounds": rounds,
         "native_batched_peer_physics": peer_physics,
-        "native_batched_peer_threads": batched_threads,
-        "times_s": paired_times,
-        **paired_ratios(paired_times),
+        "native_batched_peer_threads": run.batched_threads,
+        "times_s": times,
+        **paired_ratios(times),
     }
-    result["native_batched_peer"] = best_batched | {"runs": batched_runs}
-    # Measured before and after the MJX figures; the ratios use the faster peer, so
-    # machine noise can only make MJX look worse.
-    result["native_peer"] = max(native_runs, key=lambda r: r["control_steps_per_s"]) | {
-        "runs_control_steps_per_s": [r["control_steps_per_s"] for r in native_runs]
-    }
-    ref_train = _by_n(result["train"], ref_n)
+
+
+def measure_startup(run: Run, result: dict[str, Any]) -> None:
+    """The compile time at the ratio batch size, and the fresh-process runs asked for."""
+    args = run.args
+    ref_train = by_n(result["train"], run.ref_n)
     result["compile"] = {
-        "num_envs": ref_n,
+        "num_envs": run.ref_n,
         "train_lower_s": ref_train["lower_s"],
         "train_compile_s": ref_train["compile_s"],
     }
     if not args.no_first_step:
-        fs_n = args.first_step_num_envs or ref_n
-        log(f"time to first step ({fs_n} envs, 3 subprocesses)")
+        fs_n = args.first_step_num_envs or run.ref_n
+        run.log(f"time to first step ({fs_n} envs, 3 subprocesses)")
         result["first_step"] = bench_first_step(
             args.robot, fs_n, args.steps, args.first_step_timeout
         )
     if args.time_to_solve:
-        log("time to solve (train.py per robot)")
+        run.log("time to solve (train.py per robot)")
         result["time_to_solve"] = bench_time_to_solve(
             args.time_to_solve_num_envs,
             shlex.split(args.time_to_solve_args),
             args.time_to_solve_timeout,
         )
+
+
+def add_ratios(result: dict[str, Any], ref_n: int) -> None:
+    """The ratios into ``result``: the headline ones paired, the blocks' ones beside them."""
     r = ratios(result, ref_n)
     result["ratios"] = {"per_num_envs": r["per_num_envs"]}
     result["ratio_num_envs"] = r["ratio_num_envs"]
     result["ratio_train_vs_native_peer"] = r["ratio_train_vs_native_peer"]
     # The headline ratios are the paired ones; the ratios of the separate blocks of calls
-    # above stay beside them (``*_blocks``), as measured before the paired rounds existed.
+    # stay beside them (``*_blocks``), as measured before the paired rounds existed.
     for key in ("ratio_train_all_cores_vs_one", "ratio_train_vs_native_batched_peer"):
         result[key] = result["paired"][key]
         result[key + "_blocks"] = r[key]
-    result["ratios"]["ratio_train_vs_native_batched_peer"] = result[
-        "ratio_train_vs_native_batched_peer"
-    ]
-    result["native_batched_peer_control_steps_per_s"] = result["native_batched_peer"][
-        "control_steps_per_s"
-    ]
+    paired = result["ratio_train_vs_native_batched_peer"]
+    result["ratios"]["ratio_train_vs_native_batched_peer"] = paired
+    peer_rate = result["native_batched_peer"]["control_steps_per_s"]
+    result["native_batched_peer_control_steps_per_s"] = peer_rate
     result["ratio_mjx_vs_rollout"] = r["ratio_mjx_vs_rollout"]
     result["ratio_mjx_procs_vs_rollout"] = r["ratio_mjx_procs_vs_rollout"]
-    result["machine"]["loadavg_end"] = list(os.getloadavg())
-    result["total_wall_s"] = time.perf_counter() - t_total
 
-    if args.json:
-        common.write_json(args.json, result)
-    if args.md:
-        Path(args.md).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.md).write_text(to_markdown(result))
-    if args.plot:
-        plot(result, args.plot)
-    log(
+
+def headline(result: dict[str, Any]) -> str:
+    """The headline ratios on one line, for the log."""
+    return (
         f"ratio_train_vs_native_peer={result['ratio_train_vs_native_peer']:.2f} "
         f"ratio_train_all_cores_vs_one={common.fmt(result['ratio_train_all_cores_vs_one'], 2)} "
         f"ratio_train_vs_native_batched_peer={result['ratio_train_vs_native_batched_peer']:.2f} "
         f"ratio_mjx_vs_rollout={result['ratio_mjx_vs_rollout']:.2f} "
         f"ratio_mjx_procs_vs_rollout={common.fmt(result['ratio_mjx_procs_vs_rollout'], 2)} "
-        f"({ref_n} envs)"
+        f"({result['ratio_num_envs']} envs)"
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run every engine at every batch size and write JSON / markdown / plot."""
+    run = start_run(build_parser().parse_args(argv))
+    args = run.args
+    result: dict[str, Any] = {"machine": common.machine_info(), "settings": run_settings(run)}
+    run.log("native peer")
+    native_runs = [bench_native_peer(run.env_config, args.native_steps, args.repeats)]
+    batched_runs = measure_batched_peers(run)
+    programs = measure_sweep(run, result)
+    # The peers again after the MJX figures; the fastest run of each is the peer, so
+    # machine noise can only make MJX look worse.
+    run.log("native peer again")
+    native_runs.append(bench_native_peer(run.env_config, args.native_steps, args.repeats))
+    batched_runs += measure_batched_peers(run)
+    best_batched = max(batched_runs, key=lambda r: r["control_steps_per_s"])
+    result["paired"] = measure_paired(run, programs, best_batched["physics"])
+    result["native_batched_peer"] = best_batched | {"runs": batched_runs}
+    result["native_peer"] = max(native_runs, key=lambda r: r["control_steps_per_s"]) | {
+        "runs_control_steps_per_s": [r["control_steps_per_s"] for r in native_runs]
+    }
+    measure_startup(run, result)
+    add_ratios(result, run.ref_n)
+    result["machine"]["loadavg_end"] = list(os.getloadavg())
+    result["total_wall_s"] = time.perf_counter() - run.t0
+    if args.json:
+        common.write_json(args.json, result)
+    sps_report.write(result, args.md, args.plot)
+    run.log(headline(result))
     return 0
 
 

@@ -13,9 +13,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxpend.config import TrainConfig
-from mjxpend.evaluate import eval_key, greedy_lengths, greedy_summary
-from mjxpend.trainer import hyper_from_config, make_train, policy_table
+from mjxpend.config import PAPER_EPISODE_STEPS, TrainConfig
+from mjxpend.evaluate import eval_key, greedy_summary, scorer
+from mjxpend.loop import Chunk, run_chunks
+from mjxpend.policy import RunArrays, run_policy, table_apply
+from mjxpend.trainer import hyper_from_config, make_train
+
+
+def policy_tables(config: TrainConfig, ts: Any) -> dict[str, np.ndarray]:
+    """The tables a probe scores: the run's policy before selection, and the last table."""
+    arrays = RunArrays.of(ts)
+    return {which: run_policy(config, arrays, which).params for which in ("average", "last")}
 
 
 def probe(
@@ -27,35 +35,37 @@ def probe(
 ) -> list[dict[str, Any]]:
     """Train ``config`` (from table ``q0`` if given) and return one record per evaluation.
 
-    Every ``eval_every`` chunks, and after the last, the run's policy table (the chunk
-    average when the config averages) and the last table play ``episodes`` fresh
-    episodes of ``steps`` steps (default: the paper's episode) from the training starts;
-    nothing is checkpointed and no table is selected.
+    Every ``eval_every`` chunks, and after the last, the run's policy as ``train.py``
+    reads it before selection (``run_policy``'s ``average``) and the last table, read
+    the same way, play ``episodes`` fresh episodes of ``steps`` steps (default: the
+    paper's episode) from the training starts; nothing is checkpointed and no table is
+    selected.
     """
     trainer = make_train(config)
-    hyper = hyper_from_config(config)
-    max_steps = config.criterion_steps if steps is None else steps
-    # q is an argument: one compile for every evaluation.
-    evaluate = jax.jit(greedy_lengths(config, trainer.params, episodes, max_steps))
-    chunk = jax.jit(trainer.chunk, donate_argnums=0)
+    max_steps = PAPER_EPISODE_STEPS if steps is None else steps
+    # The table is an argument: one compile for every evaluation.
+    score = jax.jit(scorer(table_apply(config), trainer.params, episodes, max_steps))
     ts = jax.jit(trainer.init)(jax.random.key(config.seed))
     if q0 is not None:
         ts = ts.replace(q=jnp.array(q0, dtype=ts.q.dtype))  # a fresh buffer: chunk donates
     records: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-    for i in range(1, config.num_chunks + 1):
-        ts, log = chunk(ts, hyper)
-        if i % eval_every and i != config.num_chunks:
-            continue
-        key = eval_key(config.seed + i)
-        greedy = greedy_summary(np.asarray(evaluate(policy_table(config, ts), key)), max_steps)
-        last = greedy_summary(np.asarray(evaluate(ts.q, key)), max_steps)
+
+    def evaluate(chunk: Chunk) -> None:
+        done = chunk.index + 1
+        if done % eval_every and not chunk.final:
+            return
+        ts, key = chunk.state, eval_key(config.seed + done)
+        tables = policy_tables(config, ts)
+        greedy, last = (
+            greedy_summary(np.asarray(score(t, key)), max_steps) for t in tables.values()
+        )
         rec = {
             "env_steps": int(ts.env_steps),
             "episodes": int(ts.episodes),
             "window_mean": float(np.mean(np.asarray(ts.recent))),
-            "epsilon": float(log.epsilon[-1]),
-            "alpha": float(log.alpha[-1]),
+            "epsilon": float(chunk.log.epsilon[-1]),
+            "alpha": float(chunk.log.alpha[-1]),
             "solved_at_episode": int(ts.solved_at_episode),
             "greedy_success_rate": greedy["greedy_success_rate"],
             "greedy_mean_length": greedy["greedy_mean_length"],
@@ -70,4 +80,7 @@ def probe(
             f"{rec['last_table_success_rate']:.2f})",
             flush=True,
         )
+
+    chunk = jax.jit(trainer.chunk, donate_argnums=0)
+    run_chunks(chunk, ts, hyper_from_config(config), range(config.num_chunks), [evaluate])
     return records

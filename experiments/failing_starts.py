@@ -27,9 +27,9 @@ from mjxpend import checkpoint
 from mjxpend import env as envlib
 from mjxpend.checkpoint import CheckpointError
 from mjxpend.config import PAPER_EPISODE_STEPS, TrainConfig
-from mjxpend.evaluate import rollout_jit
+from mjxpend.evaluate import rollout_jit, success_rate, survived
 from mjxpend.lqr import lqr_gain
-from mjxpend.policy import lqr_cell_table, mixed_policy, policy_params
+from mjxpend.policy import RunArrays, lqr_cell_table, mixed_policy, policy_params, run_policy
 from mjxpend.robot import load_model, read_geometry
 
 
@@ -43,8 +43,9 @@ def failures(
         mixed_policy(config), pp, params, jax.random.key(ns.seed), ns.episodes, trajectory=True
     )
     length = np.asarray(res.length)  # (E,)
+    alive = np.asarray(survived(res))  # (E,) steps survived
     obs = np.asarray(res.trajectory)  # (E, T + 1, 4) x, v, c, w from each start on
-    failed = np.nonzero(length < ns.steps)[0]
+    failed = np.nonzero(alive < ns.steps)[0]
     rows = [
         {
             "start": int(i),
@@ -55,7 +56,7 @@ def failures(
         }
         for i in failed
     ]
-    return {"success_rate": float(np.mean(length >= ns.steps)), "failed": rows}
+    return {"success_rate": float(success_rate(alive, ns.steps)), "failed": rows}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         config = dataclasses.replace(config, env=env)
         control_dt = load_model(config.robot).opt.timestep * env.substeps
         gain = lqr_gain(read_geometry(load_model(config.robot)).pole_length, control_dt)
-        table, _ = checkpoint.choose_table(config, flat, "selected")
+        table = run_policy(config, RunArrays.of(flat), "selected").params
         results[path] = failures(config, table, "qlearning", gain, ns)
         if n == 0:
             cells = lqr_cell_table(config, gain)

@@ -48,7 +48,7 @@ from benchmarks.native_peer import (
 from mjxpend import checkpoint, evaluate, perturb, randomize
 from mjxpend import env as envlib
 from mjxpend.lqr import lqr_gain
-from mjxpend.policy import mixed_policy, policy_params
+from mjxpend.policy import RunArrays, mixed_policy, policy_params, run_policy
 from mjxpend.robot import LEGS, ROBOTS, load_model, read_geometry
 
 CONVERGED = {"iterations": 100, "ls_iterations": 50, "tolerance": 1e-10}
@@ -95,6 +95,7 @@ def mjx_episodes(
         traj[:, :, 5] -= traj[:, :1, 5]  # the feet's slide from where they stood
         out[name] = traj
         out[f"{name}_length"] = np.asarray(res.length)
+        out[f"{name}_survived"] = np.asarray(evaluate.survived(res))
     return out
 
 
@@ -233,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("docs/robustness"))
     ns = p.parse_args(argv)
     config, flat, _, _ = checkpoint.load(ns.nominal, None)
-    q, _ = checkpoint.choose_table(config, flat, "selected")
+    q = run_policy(config, RunArrays.of(flat), "selected").params
     steps = round(ns.seconds / (0.005 * config.env.substeps))
     cfg = dataclasses.replace(config, env=dataclasses.replace(config.env, max_steps=steps))
     dt = 0.005 * cfg.env.substeps
@@ -250,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": ns.seconds,
         "mjx": {
             name: {
-                "success_rate": float(np.mean(traj[f"{name}_length"] >= steps)),
+                "success_rate": float(evaluate.success_rate(traj[f"{name}_survived"], steps)),
                 "median_survival_s": float(np.median(traj[f"{name}_length"]) * dt),
                 "max_feet_slide_mm": float(1e3 * np.max(np.abs(traj[name][:, :, 5]))),
                 "median_abs_x_minus_b_mm": float(

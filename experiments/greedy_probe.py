@@ -4,7 +4,7 @@ Takes every ``train.py`` flag (same generated parser) plus ``--eval-every`` and
 ``--eval-episodes``. Trains in memory (no checkpoints), and after every
 ``--eval-every`` chunks runs the greedy table on fresh episodes. Prints one line per
 evaluation and, with ``--json``, writes all of them; the numbers in
-``docs/learning.md`` ("What is still missing") come from it, e.g.
+``docs/learning.md`` ("The 500-step greedy target with one table") come from it, e.g.
 
 python experiments/greedy_probe.py --robot model2 --alpha-min 0.02 --total-steps 1500000 --n-step 1
 """
@@ -18,9 +18,10 @@ import common  # also applies the project's XLA flags before JAX starts
 import numpy as np
 
 from mjxpend.cli import build_parser, config_from_args, fail
-from mjxpend.config import ConfigError, config_to_dict, validate
+from mjxpend.config import ConfigError, validate
 from mjxpend.evaluate import horizon_steps
 from mjxpend.robot import load_model
+from mjxpend.stored import config_to_dict
 
 
 def main(argv: list[str] | None = None) -> int:

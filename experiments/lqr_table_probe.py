@@ -24,7 +24,7 @@ import numpy as np
 from mjxpend import env as envlib
 from mjxpend.cli import build_parser, config_from_args, fail
 from mjxpend.config import ConfigError, TrainConfig, validate
-from mjxpend.evaluate import rollout, success_rate
+from mjxpend.evaluate import rollout, success_rate, survived
 from mjxpend.lqr import lqr_action, lqr_gain
 from mjxpend.qlearning import discretize
 from mjxpend.robot import load_model, read_geometry
@@ -69,7 +69,7 @@ def lqr_majority_table(config: TrainConfig, rounds: int) -> tuple[np.ndarray, np
         def policy(obs: jax.Array) -> jax.Array:
             return table[discretize(obs, bins, ranges)]
 
-        return success_rate(rollout(policy, params, key, 100).length, params.max_steps)
+        return success_rate(survived(rollout(policy, params, key, 100)), params.max_steps)
 
     n = config.n_states
     ones, total = np.zeros(n), np.zeros(n)
@@ -94,9 +94,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser("lqr_table_probe.py", __doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=4, help="DAgger rounds")
     parser.add_argument("--gap", type=float, default=0.5, help="initial Q advantage of the table")
+    parser.add_argument(
+        "--q-init",
+        type=float,
+        default=None,
+        help="initial Q of the non-table action (default: train.py's 1/(1-gamma))",
+    )
     parser.add_argument("--eval-every", type=int, default=4, help="chunks between evaluations")
     ns = parser.parse_args(argv)
-    rounds, gap, every = (ns.__dict__.pop(k) for k in ("rounds", "gap", "eval_every"))
+    rounds, gap, every, q_init = (
+        ns.__dict__.pop(k) for k in ("rounds", "gap", "eval_every", "q_init")
+    )
     if rounds <= 0 or every <= 0:
         fail("--rounds and --eval-every must be positive")
     try:
@@ -104,7 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         fail(str(err))
     table, _, _ = lqr_majority_table(config, rounds)
-    q0 = config.q_start + gap * jax.nn.one_hot(jnp.asarray(table), 2)  # (S, 2)
+    base = config.q_start if q_init is None else q_init
+    q0 = base + gap * jax.nn.one_hot(jnp.asarray(table), 2)  # (S, 2)
+    q0 = jnp.tile(q0, (config.tables, 1))  # (K * S, 2): every table starts from it
     records = common.probe(config, every, 100, q0=q0)
     rates = [r["greedy_success_rate"] for r in records]
     print(f"after Q-learning: final greedy {rates[-1]:.2f}, best {max(rates):.2f}")

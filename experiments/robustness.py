@@ -32,14 +32,14 @@ import mjxpend  # noqa: F401  (XLA flags and the compilation cache before JAX st
 # isort: split
 import numpy as np
 
-from mjxpend import checkpoint, perturb, plots
+from mjxpend import checkpoint, perturb, plots, study
 from mjxpend import env as envlib
 from mjxpend.choices import ROBOTS
 from mjxpend.cli import fail
 from mjxpend.config import TrainConfig
 from mjxpend.evaluate import horizon_steps
 from mjxpend.lqr import lqr_gain
-from mjxpend.policy import lqr_cell_table, mixed_policy, policy_params
+from mjxpend.policy import RunArrays, lqr_cell_table, mixed_policy, policy_params, run_policy
 from mjxpend.robot import load_model, read_geometry
 
 CONTROLLERS: tuple[str, ...] = ("qlearning_nominal", "qlearning_randomized", "lqr", "lqr_informed")
@@ -75,8 +75,8 @@ def load_table(
         config = dataclasses.replace(config, fill_visits=fill_visits)
     if config.robot != robot:
         fail(f"{path} was trained on {config.robot}, not {robot}")
-    q, which = checkpoint.choose_table(config, flat, "selected")
-    return config, q, step, which
+    policy = run_policy(config, RunArrays.of(flat), "selected")
+    return config, policy.params, step, policy.description
 
 
 def targets(entry: dict[str, Any]) -> dict[str, Any]:
@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     model = load_model(ns.robot)
     steps = horizon_steps(ns.seconds, model.opt.timestep * cfg.env.substeps)
     # Centred starts for every controller, whatever start range a table trained on.
-    env = dataclasses.replace(cfg.env, max_steps=steps, randomize=False, init_x_cm=0.0)
+    env = dataclasses.replace(cfg.env, max_steps=steps, randomize=False)
     cfg = dataclasses.replace(cfg, env=env)
     params = envlib.make_params(env)
     geom = read_geometry(model)
@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     if ns.probe:
         table = tuple(dataclasses.replace(f, values=PROBE_GRID[f.name]) for f in table)
     t0 = time.perf_counter()
-    _, results, starts = perturb.run_study(
+    _, results, starts = study.run_study(
         mixed_policy(cfg), controllers, params, geom, env.init_angle_deg, ns.episodes, ns.seed,
         lambda m: print(f"[robustness] {m}", flush=True), table=table, with_starts=True,
     )  # fmt: skip
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         "same_starts_for_every_controller": bool(same),
         "episodes_run": {n: int(starts[n].shape[0]) for n in names},
         "wall_s": wall,
-        **perturb.report(table, results, ns.episodes, ns.seed),
+        **study.report(table, results, ns.episodes, ns.seed),
     }
     ns.out.mkdir(parents=True, exist_ok=True)
     path = ns.out / ("probe.json" if ns.probe else "robustness.json")

@@ -22,11 +22,13 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
-from mjxpend.policy import mirror_average, read_policy
+from mjxpend.cli import one_line
+from mjxpend.config import ConfigError, TrainConfig
+from mjxpend.stored import config_from_dict, config_to_dict
 
 SUBDIR = "checkpoints"
 LOCK_NAME = ".lock"
+KEEP_CHECKPOINTS = 3  # the newest steps kept on disk; older ones are deleted by orbax
 log = logging.getLogger(__name__)
 
 
@@ -82,7 +84,7 @@ def unflatten_state(flat: dict[str, Any], template: Any) -> Any:
     return jax.tree_util.tree_unflatten(treedef, [x for x in leaves])
 
 
-def manager(ckpt_dir: str | Path, keep: int = 3) -> ocp.CheckpointManager:
+def manager(ckpt_dir: str | Path, keep: int = KEEP_CHECKPOINTS) -> ocp.CheckpointManager:
     """Synchronous orbax manager for ``ckpt_dir/checkpoints``."""
     options = ocp.CheckpointManagerOptions(
         max_to_keep=keep, create=True, enable_async_checkpointing=False
@@ -107,8 +109,7 @@ def save(mngr: ocp.CheckpointManager, step: int, state: Any, config: TrainConfig
     except Exception as err:  # orbax wraps OS errors in several types
         reason = err.strerror if isinstance(err, OSError) and err.strerror else err
         code = err.errno if isinstance(err, OSError) and err.errno else errno.EIO
-        text = " ".join(str(reason).split())[:300]
-        raise WriteError(code, f"cannot write checkpoint {path}: {text}") from None
+        raise WriteError(code, f"cannot write checkpoint {path}: {one_line(reason)}") from None
 
 
 def _restore_one(mngr: ocp.CheckpointManager, step: int) -> tuple[TrainConfig, dict]:
@@ -313,36 +314,3 @@ def check_arrays(config: TrainConfig, flat: dict[str, np.ndarray], step: int) ->
             )
     if not all(np.all(np.isfinite(flat[n])) for n in ("q", *optional)):
         raise CheckpointError(f"checkpoint step {step} holds non-finite Q values")
-
-
-def has_selected(config: TrainConfig, flat: dict[str, np.ndarray]) -> bool:
-    """Whether the checkpoint holds a table selection kept (``--select-every``)."""
-    return config.select_every > 0 and "best_q" in flat and float(flat["best_score"]) >= 0
-
-
-def choose_table(
-    config: TrainConfig, flat: dict[str, np.ndarray], which: str
-) -> tuple[np.ndarray, str]:
-    """(table (K * S, 2), description) of a checkpoint: ``which`` of ``choices.TABLES``.
-
-    ``selected`` is the run's policy: the table selection kept when selection ran, else
-    the chunk average when the run averaged, else the last table. Tables are returned
-    as the policy reads them (``policy.read_policy``: ``--mirror``, ``--fill-visits``);
-    the selected one was read so when selection scored it (mirror-averaging it again
-    changes nothing, and brings a table selected without ``--mirror`` to it).
-    """
-    selected = has_selected(config, flat)
-    averaged = config.average_chunks > 0 and "avg_q" in flat
-    if which == "selected" and selected:
-        desc = (
-            f"selected table (selection score {float(flat['best_score']):.2f} at env step "
-            f"{int(flat['best_env_step']):,})"
-        )
-        best = flat["best_q"]
-        return (mirror_average(best, config.n_states) if config.mirror else best), desc
-    filled = ", mirror-averaged" if config.mirror else ""
-    filled += f", cells under {config.fill_visits} visits filled" if config.fill_visits else ""
-    if which in ("selected", "average") and averaged:
-        desc = f"average of the tables over ~{config.average_chunks} chunks{filled}"
-        return read_policy(config, flat["avg_q"], flat.get("visits")), desc
-    return read_policy(config, flat["q"], flat.get("visits")), f"last table{filled}"

@@ -1,4 +1,4 @@
-"""Names a config can choose: the robots and the algorithm variants.
+"""Names a config or a command line can choose: the robots and eval.py's choices.
 
 ``config`` validates against these and the modules that implement them check against
 them too; both import this leaf module (no JAX, no MuJoCo), so neither imports the
@@ -7,9 +7,6 @@ other and a command line can reject a bad name before JAX loads.
 
 from __future__ import annotations
 
-SCHEDULES: tuple[str, ...] = ("linear", "exponential", "cosine")
-BATCH_UPDATES: tuple[str, ...] = ("sequential", "mean")
-TD_OPERATORS: tuple[str, ...] = ("max", "consistent", "advantage")
 # What eval.py plays: the greedy Q-table or the LQR baseline; and which table of a checkpoint.
 CONTROLLERS: tuple[str, ...] = ("qlearning", "lqr")
 TABLES: tuple[str, ...] = ("selected", "average", "last")

@@ -13,9 +13,14 @@ from mjxpend.config import PRESETS, ConfigError, TrainConfig, preset_config
 EXIT_USAGE = 2
 
 
-def one_line(text: str) -> str:
-    """``text`` with its line breaks escaped: a value a user typed may hold some."""
-    return "\\n".join(text.splitlines())
+ONE_LINE_CHARS = 400
+
+
+def one_line(text: object, limit: int = ONE_LINE_CHARS) -> str:
+    """``text`` as one line of at most ``limit`` characters: every run of whitespace
+    (line breaks in an orbax error or in a value a user typed) becomes one space."""
+    flat = " ".join(str(text).split())
+    return flat if len(flat) <= limit else flat[: limit - 3] + "..."
 
 
 class Parser(argparse.ArgumentParser):

@@ -1,18 +1,16 @@
 """Training configuration: one frozen dataclass, the single home of every default.
 
 The command line of ``train.py`` is generated from these fields (see ``cli.py``);
-checkpoints store the config as JSON and ``config_from_dict`` validates it back.
+checkpoints store the config as JSON and ``stored.config_from_dict`` validates it back.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import typing
 from typing import Any
 
-from mjxpend.choices import BATCH_UPDATES, ROBOTS, SCHEDULES, TD_OPERATORS
-from mjxpend.task import EnvConfig, check_spec
+from mjxpend.task import EnvConfig, check_env, check_spec
 
 # Paper section 4 (Table 2 and 4.2): minimum exploration and learning rates per robot.
 PAPER_EPS_MIN: dict[str, float] = {"model1": 0.1, "model2": 0.01}
@@ -26,23 +24,9 @@ MAX_DELAY_STEPS = 50  # --rand-max-delay: the pending-action buffer every env ca
 MAX_SEED = 2**30
 # The paper's episode: 500 steps, the length its criterion (mean 400 over 50) is set for.
 PAPER_EPISODE_STEPS = 500
-# Fields a resumed run may change: the budget and where/how it is saved.
-RESUMABLE_FIELDS: frozenset[str] = frozenset(
-    {
-        "total_steps",
-        "stop_when_solved",
-        "ckpt_dir",
-        "keep_checkpoints",
-        "resume",
-        "ckpt_every",
-        "balance_seconds",
-        "devices",
-        "mirror",  # read-time only: the trained arrays are the same either way
-    }
-)
-# Fields a stored config may lack (written before they existed), and the values that
-# reproduce how those runs read their tables.
-STORED_BEFORE: dict[str, Any] = {"mirror": False}
+# The paper's criterion: the mean return of this many consecutive episodes reaches this.
+SOLVED_WINDOW = 50
+SOLVED_RETURN = 400.0
 
 
 class ConfigError(ValueError):
@@ -83,41 +67,21 @@ class TrainConfig:
         "final alpha ('paper': the paper's value for the robot)", default=0.0001
     )
     gamma: float = _help("discount factor", default=0.99)
-    eps_spread: float = _help(
-        "each table's envs explore at floors spread evenly from --eps-min down to "
-        "(1 - S) * --eps-min (0: every env at --eps-min; docs/learning.md)",
-        default=0.0,
-    )
     eps_decay_steps: int = _help(
-        "transitions (all tables) over which epsilon decays 1 -> eps-min", default=800_000
+        "transitions (all tables) over which epsilon decays 1 -> eps-min (exponentially)",
+        default=800_000,
     )
     alpha_decay_steps: int = _help(
-        "transitions (all tables) over which alpha decays 1 -> alpha-min", default=1_600_000
-    )
-    schedule: str = _help(f"decay shape: {', '.join(SCHEDULES)}", default="exponential")
-    batch_update: str = _help(
-        "duplicate (s, a) hits in one batched step: sequential (1-(1-alpha)^n) or mean",
-        default="sequential",
+        "transitions (all tables) over which alpha decays 1 -> alpha-min (exponentially)",
+        default=1_600_000,
     )
     count_alpha: bool = _help(
         "per-cell rate never below the sample average's n/(visits+1+n), so rare cells "
         "keep learning after alpha decays (off in --preset paper; docs/learning.md)",
         default=True,
     )
-    td_operator: str = _help(
-        f"TD target: {', '.join(TD_OPERATORS)} (max = paper eq. 5; others: docs/learning.md)",
-        default="max",
-    )
     n_step: int = _help(
         "TD target over this many steps (1 = paper eq. 5; see docs/learning.md)", default=10
-    )
-    al_beta: float = _help(
-        "advantage-learning beta (only with --td-operator advantage)", default=0.9
-    )
-    q_init: float | None = _help(
-        "initial value of every Q-table entry (default: 1/(1-gamma), the largest return: "
-        "optimistic)",
-        default=None,
     )
     bins: tuple[int, ...] = _help(
         "bins per observation dimension x,v,c,w (docs/learning.md)", default=(8, 6, 16, 16)
@@ -139,16 +103,10 @@ class TrainConfig:
         "docs/learning.md, 'Mirror symmetry')",
         default=True,
     )
-    mirror_updates: bool = _help(
-        "every transition also updates its mirror cell with the other action (the task "
-        "is symmetric fore and aft, as --mirror reads it): twice the updates per step; "
-        "measured, not better than --mirror alone (docs/learning.md, 'Mirror symmetry')",
-        default=False,
-    )
     fill_visits: int = _help(
         "the policy reads a cell visited fewer than N times in training (all tables, both "
         "actions) as its better-visited neighbours vote, not by its own noisy values "
-        "(0 = off; docs/robustness.md, Filling rare cells)",
+        "(0 = off; --preset randomized; docs/robustness.md, Filling rare cells)",
         default=0,
     )
     select_every: int = _help(
@@ -163,7 +121,7 @@ class TrainConfig:
         default=20,
     )
     select_seconds: float = _help(
-        "length of each selection episode [s] (0 = the paper's episode, --criterion-steps)",
+        "length of each selection episode [s] (0 = the paper's 500-step episode)",
         default=60.0,
     )
     select_start_steps: int = _help(
@@ -171,21 +129,16 @@ class TrainConfig:
         "explore); the last table is always scored",
         default=2_000_000,
     )
-    solved_window: int = _help("episodes in the solved criterion's window", default=50)
-    solved_return: float = _help("mean return over the window that counts as solved", default=400.0)
-    criterion_steps: int = _help(
-        "the criterion counts each episode's return up to this many steps (the paper's "
-        "500-step episode), however long training episodes are",
-        default=PAPER_EPISODE_STEPS,
-    )
     balance_seconds: float = _help(
         "after training, the run's policy plays 100 fresh episodes this long [s] "
         "(summary.json balance_success_rate; 0 skips it)",
         default=60.0,
     )
-    stop_when_solved: bool = _help("stop training once the criterion holds", default=False)
+    stop_when_solved: bool = _help(
+        "stop training once the paper's criterion holds (mean return 400 over 50 episodes)",
+        default=False,
+    )
     ckpt_dir: str = _help("checkpoint directory", default="ckpt/")
-    keep_checkpoints: int = _help("checkpoints kept on disk", default=3)
     resume: bool = _help("continue from the newest good checkpoint in --ckpt-dir", default=False)
 
     @property
@@ -205,8 +158,8 @@ class TrainConfig:
 
     @property
     def q_start(self) -> float:
-        """Initial Q value after resolving the 1/(1-gamma) default."""
-        return 1.0 / (1.0 - self.gamma) if self.q_init is None else self.q_init
+        """Initial Q value: 1 / (1 - gamma), the return of never failing (optimistic)."""
+        return 1.0 / (1.0 - self.gamma)
 
     @property
     def n_states(self) -> int:
@@ -229,11 +182,9 @@ class TrainConfig:
         return max(1, math.ceil(self.total_steps / (self.num_envs * self.chunk_iters)))
 
 
-def validate(config: TrainConfig) -> TrainConfig:
-    """Raise ``ConfigError`` naming the first out-of-range value; return the config."""
-    e = config.env
-    checks: list[tuple[bool, str]] = [
-        (e.robot in ROBOTS, f"unknown robot {e.robot!r}; valid robots: {', '.join(ROBOTS)}"),
+def _run_checks(config: TrainConfig) -> list[tuple[bool, str]]:
+    """(ok, message) checks of the batch, the budget, the devices and the checkpoints."""
+    return [
         (
             0 < config.num_envs <= MAX_NUM_ENVS,
             f"--num-envs must be in 1..{MAX_NUM_ENVS}, got {config.num_envs}",
@@ -256,49 +207,49 @@ def validate(config: TrainConfig) -> TrainConfig:
             f"--num-envs {config.num_envs} must be a multiple of --devices {config.devices}",
         ),
         (config.ckpt_every > 0, f"--ckpt-every must be positive, got {config.ckpt_every}"),
-        (config.keep_checkpoints > 0, "--keep-checkpoints must be positive"),
+        (0 <= config.seed <= MAX_SEED, f"--seed must be in 0..{MAX_SEED}"),
+    ]
+
+
+def _learner_checks(config: TrainConfig) -> list[tuple[bool, str]]:
+    """(ok, message) checks of the Q-learner's rates, target and table layout."""
+    checks = [
         (0.0 <= config.gamma < 1.0, f"--gamma must be in [0, 1), got {config.gamma}"),
         (config.eps_decay_steps > 0, "--eps-decay-steps must be positive"),
-        (
-            0.0 <= config.eps_spread <= 1.0,
-            f"--eps-spread must be in [0, 1], got {config.eps_spread}",
-        ),
         (config.alpha_decay_steps > 0, "--alpha-decay-steps must be positive"),
-        (
-            config.batch_update in BATCH_UPDATES,
-            f"--batch-update must be one of {', '.join(BATCH_UPDATES)}",
-        ),
-        (
-            config.td_operator in TD_OPERATORS,
-            f"--td-operator must be one of {', '.join(TD_OPERATORS)}",
-        ),
         (
             0 < config.n_step <= MAX_N_STEP,
             f"--n-step must be in 1..{MAX_N_STEP}, got {config.n_step}",
         ),
-        (
-            config.n_step == 1 or config.td_operator != "consistent",
-            "--td-operator consistent needs --n-step 1",
-        ),
-        (0.0 <= config.al_beta < 1.0, f"--al-beta must be in [0, 1), got {config.al_beta}"),
-        (config.schedule in SCHEDULES, f"--schedule must be one of {', '.join(SCHEDULES)}"),
         (len(config.bins) == 4, f"--bins needs 4 values (x,v,c,w), got {len(config.bins)}"),
         (all(b > 0 for b in config.bins), f"--bins must all be positive, got {config.bins}"),
         (len(config.obs_range) == 4, "--obs-range needs 4 values (x,v,c,w)"),
-        (all(r > 0 for r in config.obs_range), "--obs-range values must be positive"),
-        (config.solved_window > 0, "--solved-window must be positive"),
-        (config.criterion_steps > 0, "--criterion-steps must be positive"),
+        (
+            all(math.isfinite(r) and r > 0 for r in config.obs_range),
+            "--obs-range values must be positive and finite",
+        ),
+        (
+            config.average_chunks >= 0,
+            f"--average-chunks must be >= 0, got {config.average_chunks}",
+        ),
+        (config.fill_visits >= 0, f"--fill-visits must be >= 0, got {config.fill_visits}"),
+    ]
+    for name in ("eps_min", "alpha_min"):
+        v = getattr(config, name)
+        flag = "--" + name.replace("_", "-")
+        checks.append((v is None or 0.0 <= v <= 1.0, f"{flag} must be in [0, 1], got {v}"))
+    return checks
+
+
+def _scoring_checks(config: TrainConfig) -> list[tuple[bool, str]]:
+    """(ok, message) checks of selection and the final balance test."""
+    return [
         (
             0.0 <= config.balance_seconds <= MAX_BALANCE_SECONDS,
             f"--balance-seconds must be in [0, {MAX_BALANCE_SECONDS:.0f}], "
             f"got {config.balance_seconds}",
         ),
         (config.select_every >= 0, f"--select-every must be >= 0, got {config.select_every}"),
-        (
-            config.average_chunks >= 0,
-            f"--average-chunks must be >= 0, got {config.average_chunks}",
-        ),
-        (config.fill_visits >= 0, f"--fill-visits must be >= 0, got {config.fill_visits}"),
         (config.select_episodes > 0, "--select-episodes must be positive"),
         (
             0.0 <= config.select_seconds <= MAX_BALANCE_SECONDS,
@@ -306,42 +257,21 @@ def validate(config: TrainConfig) -> TrainConfig:
             f"got {config.select_seconds}",
         ),
         (config.select_start_steps >= 0, "--select-start-steps must be >= 0"),
-        (e.substeps > 0, f"--substeps must be positive, got {e.substeps}"),
-        (e.delta_mm > 0, f"--delta-mm must be positive, got {e.delta_mm}"),
-        (e.max_steps > 0, f"--max-steps must be positive, got {e.max_steps}"),
-        (
-            e.cut_steps == 0 or e.cut_steps >= 1,
-            f"--cut-steps must be 0 (off) or >= 1, got {e.cut_steps}",
-        ),
-        (e.init_angle_deg >= 0 and e.init_rate_deg >= 0, "start ranges must be >= 0"),
-        (
-            0 <= e.init_x_cm < e.x_limit_cm,
-            f"--init-x-cm must be in [0, --x-limit-cm {e.x_limit_cm:g}), got {e.init_x_cm}",
-        ),
-        (e.angle_limit_deg > 0 and e.x_limit_cm > 0, "limits must be positive"),
     ]
-    checks.append((0 <= config.seed <= MAX_SEED, f"--seed must be in 0..{MAX_SEED}"))
-    checks += check_spec(e.range_spec(), MAX_DELAY_STEPS)
-    # NaN and inf pass the range checks above on some fields; none of them means anything.
-    for name, value in (
-        ("obs-range", config.obs_range),
-        ("solved-return", (config.solved_return,)),
-        ("q-init", () if config.q_init is None else (config.q_init,)),
-        ("delta-mm", (e.delta_mm,)),
-        ("init-angle-deg", (e.init_angle_deg,)),
-        ("init-rate-deg", (e.init_rate_deg,)),
-        ("init-x-cm", (e.init_x_cm,)),
-        ("angle-limit-deg", (e.angle_limit_deg,)),
-        ("x-limit-cm", (e.x_limit_cm,)),
-        ("settle-s", (e.settle_s,)),
-        ("cut-steps", (e.cut_steps,)),
-    ):
-        checks.append((all(math.isfinite(v) for v in value), f"--{name} must be finite"))
-    for name in ("eps_min", "alpha_min"):
-        v = getattr(config, name)
-        flag = "--" + name.replace("_", "-")
-        checks.append((v is None or 0.0 <= v <= 1.0, f"{flag} must be in [0, 1], got {v}"))
-    for ok, message in checks:
+
+
+def validate_env(env: EnvConfig) -> EnvConfig:
+    """Raise ``ConfigError`` naming the first bad task field (train.py's and eval.py's)."""
+    for ok, message in [*check_env(env), *check_spec(env.range_spec(), MAX_DELAY_STEPS)]:
+        if not ok:
+            raise ConfigError(message)
+    return env
+
+
+def validate(config: TrainConfig) -> TrainConfig:
+    """Raise ``ConfigError`` naming the first out-of-range value; return the config."""
+    validate_env(config.env)
+    for ok, message in [*_run_checks(config), *_learner_checks(config), *_scoring_checks(config)]:
         if not ok:
             raise ConfigError(message)
     if config.table_bytes > MAX_TABLE_BYTES:
@@ -411,87 +341,3 @@ def preset_config(name: str) -> TrainConfig:
             mirror=False,
         )
     raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
-
-
-def config_to_dict(config: TrainConfig) -> dict[str, Any]:
-    """JSON-ready dict of a config (tuples become lists)."""
-    return dataclasses.asdict(config)
-
-
-def _coerce(value: Any, hint: Any, name: str) -> Any:
-    """Check a JSON value against a field type; reject anything ill-typed."""
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        args = typing.get_args(hint)
-        if value is None and type(None) in args:
-            return None
-        return _coerce(value, next(a for a in args if a is not type(None)), name)
-    if origin is tuple:
-        (item, _) = typing.get_args(hint)
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"config field {name!r} must be a list, got {value!r}")
-        return tuple(_coerce(v, item, name) for v in value)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"config field {name!r} must be a bool, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"config field {name!r} must be an int, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"config field {name!r} must be a number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"config field {name!r} must be a string, got {value!r}")
-        return value
-    raise ConfigError(f"config field {name!r} has unsupported type {hint!r}")
-
-
-def _from_dict(cls: type, data: Any, prefix: str = "") -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"config section {prefix or 'root'!r} must be an object")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ConfigError(f"unknown config field(s): {', '.join(prefix + u for u in unknown)}")
-    kwargs = {}
-    for name, value in data.items():
-        hint = hints[name]
-        if dataclasses.is_dataclass(hint):
-            kwargs[name] = _from_dict(hint, value, prefix=f"{name}.")
-        else:
-            kwargs[name] = _coerce(value, hint, prefix + name)
-    return cls(**kwargs)
-
-
-def config_from_dict(data: Any) -> TrainConfig:
-    """Rebuild and validate a config from its JSON form; unknown/ill-typed fields fail.
-
-    A field of ``STORED_BEFORE`` the JSON lacks takes its value there, not the default.
-    """
-    if isinstance(data, dict):
-        data = {**{k: v for k, v in STORED_BEFORE.items() if k not in data}, **data}
-    try:
-        return validate(_from_dict(TrainConfig, data))
-    except (TypeError, ValueError) as err:
-        raise ConfigError(str(err)) from None
-
-
-def config_diff(
-    a: TrainConfig, b: TrainConfig, ignore: frozenset[str] = RESUMABLE_FIELDS
-) -> list[str]:
-    """Dotted names of fields that differ between two configs (``ignore`` skipped)."""
-    da, db = config_to_dict(a), config_to_dict(b)
-    out = []
-    for key in da:
-        if key in ignore:
-            continue
-        if isinstance(da[key], dict):
-            out += [f"{key}.{k}" for k in da[key] if da[key][k] != db[key][k]]
-        elif da[key] != db[key]:
-            out.append(key)
-    return out

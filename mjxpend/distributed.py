@@ -1,10 +1,13 @@
-"""Scale-out: the environment batch sharded over devices and processes, one Q-table.
+"""Scale-out: the environment batch sharded over devices and processes.
 
 The trainer's per-shard functions (``make_train(..., axis_name="envs")``) run under
 ``shard_map`` over a 1-D mesh of every device of every process: each shard steps its
-slice of the environments, the per-cell TD sums and counts are ``psum``-ed and the
-completed episodes ``all_gather``-ed, so every device holds the same table and the
-update is the one an unsharded batch of the same global size would make.
+slice of the environments and the completed episodes are ``all_gather``-ed once per
+chunk. When the shards split the ``--tables`` evenly (``trainer.tables_per_shard``)
+each shard holds only the tables its own envs learn into and no TD sum crosses
+devices; otherwise every shard holds every table and the per-cell TD sums and counts
+are ``psum``-ed. Either way the update is the one an unsharded batch of the same
+global size makes, bit for bit on one host (``tests/test_distributed.py``).
 
 Several processes (one CPU device each) join with ``jax.distributed`` over gloo::
 
@@ -12,7 +15,7 @@ Several processes (one CPU device each) join with ``jax.distributed`` over gloo:
         --process-id 0 --robot model2 --num-envs 512 --total-steps 200000
 
 Its command line trains ``--total-steps`` and prints (and with ``--out`` writes) the
-last table: selection, the final test and checkpoints are ``train.py``'s, and their
+last tables: selection, the final test and checkpoints are ``train.py``'s, and their
 flags, accepted because every config field is a flag, change nothing here.
 """
 
@@ -36,6 +39,7 @@ from jax.sharding import PartitionSpec as P
 from mjxpend.cli import build_parser, config_from_args, fail
 from mjxpend.config import ConfigError, TrainConfig, validate
 from mjxpend.env import make_params
+from mjxpend.loop import run_chunks
 from mjxpend.trainer import (
     Hyper,
     StepLog,
@@ -156,11 +160,8 @@ def train_sharded(config: TrainConfig, mesh: Mesh) -> dict:
     if jax.process_count() > 1:
         multihost_utils.sync_global_devices("mjxpend compiled")
     ts = init_c(seed)
-    chunk_fn = chunk_c
     t0 = time.perf_counter()
-    for _ in range(config.num_chunks):
-        ts, _ = chunk_fn(ts, hyper)
-    jax.block_until_ready(ts.q)
+    ts = run_chunks(chunk_c, ts, hyper, range(config.num_chunks))
     wall = time.perf_counter() - t0
     # Each process holds only its shards' tables when they split (tables_per_shard).
     sharded = tables_per_shard(config, mesh.devices.size)

@@ -14,10 +14,9 @@ terminating step.
 Termination: ``terminated`` when ``|c| >= 4.1 deg`` or ``|x| >= 4.2 cm`` or the physics
 produced a non-finite state; ``truncated`` when the episode reaches ``max_steps``
 (12,000 by default, 60 s; the paper's 500 with ``--preset paper``) without
-terminating, or, in training with ``EnvConfig.cut_steps``, at a random step past
-``cut_after`` (``random_cut``). The two flags are never both set. After either, the env
-auto-resets to a freshly drawn random start; ``final_obs`` keeps the observation
-before the reset for learning.
+terminating. The two flags are never both set. After either, the env auto-resets to a
+freshly drawn random start; ``final_obs`` keeps the observation before the reset for
+learning.
 
 Randomized physics (``EnvConfig.randomize``, ``randomize.py``): every reset draws the
 episode's physics, sensing and actuation delay from ``EnvParams.randomize`` and carries
@@ -73,15 +72,6 @@ class EnvParams:
     pole_dof: int = struct.field(pytree_node=False)
     # Randomized physics: where each reset draws its episode from; None: the nominal robot.
     randomize: Ranges | None = None
-    # Starts off centre (``EnvConfig.init_x_cm``): the body displacement's half-range ()
-    # [m]; None: every start at the settled pose, and nothing of it is traced.
-    init_x: jax.Array | None = None
-    # Random cuts (``EnvConfig.cut_steps``): the per-step chance () that a training
-    # episode is truncated early; None: only ``max_steps`` truncates.
-    cut_prob: jax.Array | None = None
-    # No cut before this step, so an episode's first ``cut_after`` steps (the paper's
-    # criterion counts its first 500) are whole; the trainer sets it.
-    cut_after: int = struct.field(pytree_node=False, default=0)
 
     @property
     def control_dt(self) -> jax.Array:
@@ -108,7 +98,14 @@ class State:
     rand: Randomized | None = None  # this episode's physics draw and sensing (randomize)
 
 
-def settle(mj_model: mujoco.MjModel, geom: RobotGeometry, seconds: float) -> mujoco.MjData:
+# Native settling before the start pose is taken [s]: the robot sags during its first
+# second (docs/physics.md), and the settled pose is the start and x = 0.
+SETTLE_S = 1.5
+
+
+def settle(
+    mj_model: mujoco.MjModel, geom: RobotGeometry, seconds: float = SETTLE_S
+) -> mujoco.MjData:
     """Stand the robot on its IK pose with the pole held upright until it stops sagging."""
     data = mujoco.MjData(mj_model)
     q = np.asarray(controller.stand_targets(geom))  # (12,)
@@ -131,7 +128,7 @@ def make_params(
     """Compile the robot, settle it natively and pack everything ``step`` reads."""
     mj_model = load_model(config.robot) if mj_model is None else mj_model
     geom = read_geometry(mj_model)
-    settled = settle(mj_model, geom, config.settle_s)
+    settled = settle(mj_model, geom)
     f32 = lambda v: jnp.asarray(v, dtype=jnp.float32)  # noqa: E731
     rand = None
     if config.randomize:
@@ -157,8 +154,6 @@ def make_params(
         pole_qpos=geom.pole_qpos_adr,
         pole_dof=geom.pole_dof_adr,
         randomize=rand,
-        init_x=f32(config.init_x_cm * 1e-2) if config.init_x_cm > 0 else None,
-        cut_prob=f32(1.0 / config.cut_steps) if config.cut_steps > 0 else None,
     )
 
 
@@ -227,32 +222,10 @@ def _start_data(key: jax.Array, params: EnvParams) -> mjx.Data:
     return data.replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
 
 
-def shift_start(
-    data: mjx.Data, key: jax.Array, params: EnvParams
-) -> tuple[mjx.Data, jax.Array, jax.Array]:
-    """(data, joint targets (12,), body command ()) of a start displaced by U(±init_x).
-
-    The body moves by b over feet that stay where they stood: the legs take the IK pose
-    of ``controller.body_targets(b)`` (the settled sag kept), the servos hold it, and the
-    controller continues from b, as if it had commanded it.
-    """
-    b = jax.random.uniform(key, (), minval=-params.init_x, maxval=params.init_x)  # [m]
-    q_cmd = controller.body_targets(b, params.controller)  # (12,)
-    legs = jnp.array(params.leg_qpos)
-    qpos = data.qpos.at[legs].add(q_cmd - params.q_stand).at[params.root_qpos].add(b)
-    ctrl = data.ctrl.at[jnp.array(params.leg_ctrl)].set(q_cmd)
-    return data.replace(qpos=qpos, ctrl=ctrl), q_cmd, b
-
-
 def reset(key: jax.Array, params: EnvParams) -> State:
     """Start an episode from a freshly drawn random start."""
     k_start, k_next = jax.random.split(key)
     data = _start_data(k_start, params)
-    q_cmd, b_cmd = params.q_stand, jnp.zeros(())
-    if params.init_x is not None:
-        # A key of its own: the tilt and rate are those of the centred reset.
-        k_next, k_x = jax.random.split(k_next)
-        data, q_cmd, b_cmd = shift_start(data, k_x, params)
     obs = observe(data, params)
     rand = None
     if params.randomize is not None:
@@ -264,8 +237,8 @@ def reset(key: jax.Array, params: EnvParams) -> State:
         data=data,
         obs=obs,
         final_obs=obs,
-        q_cmd=q_cmd,
-        b_cmd=b_cmd,
+        q_cmd=params.q_stand,
+        b_cmd=jnp.zeros(()),
         reward=jnp.zeros(()),
         terminated=false,
         truncated=false,
@@ -365,27 +338,9 @@ def physics_step(state: State, action: jax.Array, params: EnvParams) -> State:
     )
 
 
-def random_cut(nxt: State, key: jax.Array, params: EnvParams) -> State:
-    """``nxt`` truncated with chance ``cut_prob`` if past ``cut_after`` and not terminated.
-
-    A cut is a truncation (the learner bootstraps through it), so it changes which
-    states training visits, not what an action is worth: more episodes, more starts.
-    """
-    # A draw of its own (fold_in): the reset's splits of ``key`` stay what they were.
-    u = jax.random.uniform(jax.random.fold_in(key, 1))  # () in [0, 1)
-    cut = (nxt.t > params.cut_after) & ~nxt.terminated & (u < params.cut_prob)
-    truncated = nxt.truncated | cut
-    return nxt.replace(
-        truncated=truncated,
-        episode_length=jnp.where(nxt.terminated | truncated, nxt.t, 0),
-    )
-
-
 def step(state: State, action: jax.Array, params: EnvParams) -> State:
     """One control step with auto-reset to a fresh random start when the episode ends."""
     nxt = physics_step(state, action, params)
-    if params.cut_prob is not None:
-        nxt = random_cut(nxt, state.key, params)
     done = nxt.terminated | nxt.truncated
     k_reset, k_keep = jax.random.split(state.key)
     fresh = reset(k_reset, params)

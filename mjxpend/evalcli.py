@@ -10,7 +10,6 @@ User errors print one ``error: ...`` line and exit 2.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -47,11 +46,6 @@ def build_parser() -> Parser:
         "--init-rate-deg",
         type=float,
         help="start pole rate drawn from U(-r, r) [deg/s] (default: the training run's)",
-    )
-    p.add_argument(
-        "--init-x-cm",
-        type=float,
-        help="start body displacement drawn from U(-a, a) [cm] (default: the training run's)",
     )
     p.add_argument(
         "--controller",
@@ -100,28 +94,24 @@ def build_parser() -> Parser:
     return p
 
 
-def _one_line(err: BaseException) -> str:
-    """Message of ``err`` on one line (orbax errors can span many)."""
-    text = " ".join(str(err).split())
-    return text if len(text) <= 400 else text[:397] + "..."
-
-
 def check_args(ns: Any, parser: Parser) -> None:
-    """The flags on their own (nothing loaded or compiled); a bad one exits 2 via ``parser``."""
+    """eval.py's own flags (nothing loaded or compiled); a bad one exits 2 via ``parser``.
+
+    The task's flags (the starts, ``--fill-visits``) are checked where the checkpoint's
+    config is known, by the checks ``train.py`` uses (``config.validate``).
+    """
     if ns.episodes <= 0:
         parser.error(f"--episodes must be positive, got {ns.episodes}")
-    if ns.fill_visits is not None and ns.fill_visits < 0:
-        parser.error(f"--fill-visits must be >= 0, got {ns.fill_visits}")
     if ns.perturb_episodes <= 0:
         parser.error(f"--perturb-episodes must be positive, got {ns.perturb_episodes}")
     if ns.seconds is not None and not 0 < ns.seconds <= MAX_EVAL_SECONDS:
         parser.error(f"--seconds must be in (0, {MAX_EVAL_SECONDS:.0f}], got {ns.seconds}")
-    for name in ("init_angle_deg", "init_rate_deg", "init_x_cm"):
-        value = getattr(ns, name)
-        if value is not None and not (math.isfinite(value) and value >= 0):
-            parser.error(f"--{name.replace('_', '-')} must be >= 0, got {value}")
     if ns.controller == "qlearning" and ns.dir is None:
         parser.error("DIR is required (or pass --controller lqr --robot NAME)")
+    read = {"--fill-visits": ns.fill_visits, "--mirror": ns.mirror, "--step": ns.step}
+    given = [flag for flag, value in read.items() if value is not None]
+    if ns.dir is None and given:
+        parser.error(f"{given[0]} reads the table of a training DIR; none was given")
     if ns.controller == "lqr" and ns.dir is None and ns.robot is None:
         parser.error("--controller lqr needs --robot NAME or a training DIR")
 
@@ -139,9 +129,9 @@ def main(argv: list[str] | None = None) -> int:
         target = evalrun.resolve(ns)
         evalrun.evaluate(target, ns)
     except (CheckpointError, ConfigError) as err:
-        fail(_one_line(err))
+        fail(str(err))
     except OSError as err:  # e.g. an output directory that cannot be written
-        fail(_one_line(err))
+        fail(str(err))
     return 0
 
 

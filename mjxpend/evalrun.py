@@ -17,12 +17,28 @@ import jax
 import numpy as np
 
 import mjxpend._gl  # noqa: F401  (MUJOCO_GL before the imports below load mujoco)
-from mjxpend import checkpoint, metrics, perturb, plots, video
+from mjxpend import checkpoint, metrics, plots, study, video
 from mjxpend import env as envlib
-from mjxpend.config import ConfigError, TrainConfig
+from mjxpend.config import (
+    PAPER_EPISODE_STEPS,
+    SOLVED_RETURN,
+    SOLVED_WINDOW,
+    ConfigError,
+    TrainConfig,
+    validate,
+    validate_env,
+)
 from mjxpend.evaluate import Rollout, horizon_steps, rollout_jit, summarize, typical_and_worst
 from mjxpend.lqr import lqr_gain
-from mjxpend.policy import MixedPolicy, PolicyParams, mixed_policy, policy_params
+from mjxpend.policy import (
+    Policy,
+    RunArrays,
+    has_selected,
+    lqr_policy,
+    mixed_policy,
+    policy_params,
+    run_policy,
+)
 from mjxpend.robot import RobotGeometry, load_model, read_geometry
 
 EVAL_SUBDIR = "eval"
@@ -41,8 +57,7 @@ class Target:
     source: Path | None  # training directory, if any
     step: int | None  # checkpoint step, if any
     flat: dict[str, np.ndarray] | None  # checkpoint arrays, if any
-    q: np.ndarray | None = None  # (S, 2) the evaluated table, if any
-    table: str | None = None  # which table of the checkpoint that is, in words
+    policy: Policy | None = None  # the checkpoint's policy (None: the LQR, built with its gain)
 
 
 def stage(message: str) -> None:
@@ -56,28 +71,19 @@ def resolve(ns: Any) -> Target:
     Only complete checkpoints are read (orbax renames a step's temporary directory when
     it is final) and the training lock is not taken: a running ``train.py`` is no bar.
     """
-    step = flat = q = table = None
+    step = flat = policy = None
     if ns.dir is not None:
         stage(f"loading checkpoint from {ns.dir}")
         config, flat, step, warnings = checkpoint.load(ns.dir, ns.step)
         for w in warnings:
             print(f"warning: {w}", file=sys.stderr)
         checkpoint.check_arrays(config, flat, step)
-        if ns.fill_visits is not None:  # a read-time choice: the trained arrays are the same
-            config = dataclasses.replace(config, fill_visits=ns.fill_visits)
-        if ns.mirror is not None:
-            selected = checkpoint.has_selected(config, flat) and ns.table == "selected"
-            if selected and config.mirror and not ns.mirror:
-                raise ConfigError(
-                    "the selected table was stored mirror-averaged; --no-mirror reads only "
-                    "--table average or --table last"
-                )
-            config = dataclasses.replace(config, mirror=ns.mirror)
-        q, table = checkpoint.choose_table(config, flat, ns.table)
         if ns.robot is not None and ns.robot != config.robot:
             raise ConfigError(
                 f"--robot {ns.robot} does not match the checkpoint's robot {config.robot}"
             )
+        config = read_choices(config, RunArrays.of(flat), ns)
+        policy = run_policy(config, RunArrays.of(flat), ns.table)
         out_dir = ns.out_dir or Path(ns.dir) / EVAL_SUBDIR
     else:
         config = TrainConfig(env=envlib.EnvConfig(robot=ns.robot))
@@ -106,9 +112,27 @@ def resolve(ns: Any) -> Target:
         source=None if ns.dir is None else Path(ns.dir),
         step=step,
         flat=flat,
-        q=q,
-        table=table,
+        policy=policy,
     )
+
+
+def read_choices(config: TrainConfig, arrays: RunArrays, ns: Any) -> TrainConfig:
+    """``config`` with eval's read-time choices (``--fill-visits``, ``--mirror``), checked.
+
+    The trained arrays are the same either way; a selected table stored mirror-averaged
+    cannot be read without the mirror.
+    """
+    if ns.fill_visits is not None:
+        config = validate(dataclasses.replace(config, fill_visits=ns.fill_visits))
+    if ns.mirror is not None:
+        selected = has_selected(config, arrays) and ns.table == "selected"
+        if selected and config.mirror and not ns.mirror:
+            raise ConfigError(
+                "the selected table was stored mirror-averaged; --no-mirror reads only "
+                "--table average or --table last"
+            )
+        config = dataclasses.replace(config, mirror=ns.mirror)
+    return config
 
 
 def eval_env(config: TrainConfig, ns: Any) -> envlib.EnvConfig:
@@ -116,37 +140,27 @@ def eval_env(config: TrainConfig, ns: Any) -> envlib.EnvConfig:
 
     The horizon becomes ``max_steps``, so the rollout, the robustness study and the video
     all last it; by default it is the paper's episode, whatever the training length. The
-    robot is the nominal one, even for a table trained with ``--randomize``.
+    robot is the nominal one, even for a table trained with ``--randomize``. The starts
+    are checked as ``train.py`` checks them (``config.validate_env``).
     """
     env = config.env
     if ns.seconds is None:
-        steps = config.criterion_steps
+        steps = PAPER_EPISODE_STEPS
     else:
         control_dt = load_model(env.robot).opt.timestep * env.substeps
         steps = horizon_steps(ns.seconds, control_dt)
     starts = {
         name: getattr(ns, name)
-        for name in ("init_angle_deg", "init_rate_deg", "init_x_cm")
+        for name in ("init_angle_deg", "init_rate_deg")
         if getattr(ns, name) is not None
     }
-    if starts.get("init_angle_deg", 0.0) >= env.angle_limit_deg:
-        # Such a start terminates before the policy acts.
-        raise ConfigError(
-            f"--init-angle-deg must be below the {env.angle_limit_deg:g} deg termination "
-            f"tilt, got {starts['init_angle_deg']}"
-        )
-    if starts.get("init_x_cm", 0.0) >= env.x_limit_cm:
-        raise ConfigError(
-            f"--init-x-cm must be below the {env.x_limit_cm:g} cm termination "
-            f"displacement, got {starts['init_x_cm']}"
-        )
-    return dataclasses.replace(env, max_steps=steps, randomize=False, **starts)
+    return validate_env(dataclasses.replace(env, max_steps=steps, randomize=False, **starts))
 
 
 def print_table(result: dict[str, Any]) -> None:
     """The headline numbers as a two-column table on stdout."""
     step = result["checkpoint_step"]
-    source = "LQR baseline" if step is None else f"{result['table']}, checkpoint step {step}"
+    source = result["policy"] if step is None else f"{result['policy']}, checkpoint step {step}"
     rows = [
         ("controller", f"{result['controller']} ({source})"),
         ("robot", result["robot"]),
@@ -154,7 +168,7 @@ def print_table(result: dict[str, Any]) -> None:
         (
             "starts",
             f"tilt U(±{result['init_angle_deg']:g}) deg, rate U(±{result['init_rate_deg']:g}) "
-            f"deg/s, x U(±{result['init_x_cm']:g}) cm",
+            "deg/s",
         ),
         ("horizon", f"{result['max_steps']} steps ({result['seconds']:g} s)"),
         ("mean length", f"{result['mean_length']:.1f} / {result['max_steps']}"),
@@ -205,22 +219,22 @@ def make_figures(target: Target, params: envlib.EnvParams, res: Rollout) -> list
             written.append(
                 plots.learning_curve(
                     records,
-                    cfg.solved_window,
-                    cfg.solved_return,
+                    SOLVED_WINDOW,
+                    SOLVED_RETURN,
                     f"Q-learning, {cfg.robot}: reward per episode during training",
                     out / "learning_curve.png",
                 )
             )
         else:
             stage("no metrics.jsonl records: learning curve skipped")
-        assert target.flat is not None and target.q is not None
+        assert target.flat is not None and target.policy is not None
         written.append(
             plots.policy_maps(
-                target.q,
+                np.asarray(target.policy.params),
                 target.flat["visits"],
                 tuple(cfg.bins),
                 tuple(cfg.obs_range),
-                f"{target.table} of {cfg.robot}, checkpoint step {target.step}",
+                f"{target.policy.description} of {cfg.robot}, checkpoint step {target.step}",
                 out / "policy.png",
             )
         )
@@ -228,11 +242,7 @@ def make_figures(target: Target, params: envlib.EnvParams, res: Rollout) -> list
 
 
 def make_video(
-    target: Target,
-    params: envlib.EnvParams,
-    policy: MixedPolicy,
-    pp: PolicyParams,
-    key: jax.Array,
+    target: Target, params: envlib.EnvParams, policy: Policy, key: jax.Array
 ) -> str | None:
     """Render the first evaluation episode to MP4; return its path (None if skipped)."""
     model = load_model(target.config.robot)
@@ -242,7 +252,7 @@ def make_video(
         return None
     probe.close()
     stage("video: compiling and running one MJX episode")
-    qpos, length = video.collect_qpos(policy, pp, params, key)
+    qpos, length = video.collect_qpos(policy.apply, policy.params, params, key)
     qpos = np.asarray(qpos)[: int(length) + 1]
     stage(f"video: rendering {qpos.shape[0]} frames")
     path = target.out_dir / "episode.mp4"
@@ -263,15 +273,16 @@ def robustness(
 ) -> dict[str, Any]:
     """Success rate per perturbation factor for the Q-table (if any) and the LQR baseline."""
     cfg = target.config
-    names = ["lqr"] if target.flat is None else ["qlearning", "lqr"]
-    controllers = {c: policy_params(cfg, target.q, gain, c) for c in names}
-    table, results = perturb.run_study(
+    names = ["lqr"] if target.policy is None else ["qlearning", "lqr"]
+    table = None if target.policy is None else target.policy.params
+    controllers = {c: policy_params(cfg, table, gain, c) for c in names}
+    table, results = study.run_study(
         mixed_policy(cfg), controllers, params, geom, cfg.env.init_angle_deg, episodes, seed, stage
     )
     report = {
         "robot": cfg.robot,
         "checkpoint_step": target.step,
-        **perturb.report(table, results, episodes, seed),
+        **study.report(table, results, episodes, seed),
     }
     out = target.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -288,13 +299,12 @@ def evaluate(target: Target, ns: Any) -> dict[str, Any]:
     params = envlib.make_params(cfg.env)
     geom = read_geometry(load_model(cfg.robot))
     gain = lqr_gain(geom.pole_length, float(params.control_dt))
-    policy = mixed_policy(cfg)
-    pp = policy_params(cfg, target.q, gain, target.controller)
+    policy = target.policy if target.controller == "qlearning" else lqr_policy(gain)
     episodes = ns.episodes
     key = jax.random.key(ns.seed)
     stage(f"compiling and running {episodes} {target.controller} episodes")
     t0 = time.perf_counter()
-    res = rollout_jit(policy, pp, params, key, episodes, trajectory=True)
+    res = rollout_jit(policy.apply, policy.params, params, key, episodes, trajectory=True)
     jax.block_until_ready(res.length)
     rollout_s = time.perf_counter() - t0
     result: dict[str, Any] = {
@@ -302,12 +312,11 @@ def evaluate(target: Target, ns: Any) -> dict[str, Any]:
         "controller": target.controller,
         "checkpoint_step": target.step,
         "checkpoint_dir": None if target.source is None else str(target.source),
-        "table": target.table,
+        "policy": policy.description,
         "seed": ns.seed,
         "max_steps": cfg.env.max_steps,
         "init_angle_deg": cfg.env.init_angle_deg,
         "init_rate_deg": cfg.env.init_rate_deg,
-        "init_x_cm": cfg.env.init_x_cm,
         **summarize(res, float(params.control_dt)),
         "env": dataclasses.asdict(cfg.env),
         "rollout_s": rollout_s,
@@ -323,7 +332,7 @@ def evaluate(target: Target, ns: Any) -> dict[str, Any]:
     if ns.video:
         # Episode 0 of the evaluation: the video shows the trajectory figure's episode.
         first_key = jax.random.split(key, episodes)[0]
-        result["video"] = make_video(target, params, policy, pp, first_key)
+        result["video"] = make_video(target, params, policy, first_key)
     if ns.perturb:
         report = robustness(target, params, geom, gain, ns.perturb_episodes, ns.seed)
         result["robustness"] = str(target.out_dir / "robustness.json")

@@ -1,8 +1,10 @@
 """Policy evaluation on fresh episodes: the one rollout and its statistics.
 
-Every evaluation goes through ``episode``: training's selection and final score
-(``run``), sweeps, ``eval.py`` (table, figures, video, robustness study) and the
-experiments. An episode starts from ``reset``, explores never, never auto-resets, and
+Every evaluation goes through ``episode``: training's selection and final test
+(``scoring``), sweeps, ``eval.py`` (table, figures, video, robustness study) and the
+experiments. Success is one thing everywhere: an episode succeeds over ``steps`` steps
+when it survives them, that is, when ``survived`` (its length, less a terminating last
+step) reaches ``steps``. An episode starts from ``reset``, explores never, never auto-resets, and
 lasts ``steps`` control steps unless it terminates first. The horizon is a static
 argument, so a long evaluation does not need another ``EnvParams.max_steps`` (the
 env's truncation flag is ignored here: the horizon ends the episode). A start
@@ -26,14 +28,14 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from mjxpend import env as envlib
-from mjxpend.config import PAPER_EPISODE_STEPS, TrainConfig
-from mjxpend.qlearning import greedy_policy
+from mjxpend.config import PAPER_EPISODE_STEPS
+from mjxpend.policy import PolicyApply
 
-Policy = Callable[[jax.Array], jax.Array]  # observation (4,) -> action ()
-PolicyApply = Callable[[Any, jax.Array], jax.Array]  # (policy params, obs (4,)) -> action ()
+Act = Callable[[jax.Array], jax.Array]  # observation (4,) -> action ()
 Record = Callable[[envlib.State], Any]  # what a trajectory keeps of each state
 Disturb = Callable[[envlib.State], envlib.State]  # applied before each step's physics
-GreedyEval = Callable[[jax.Array, jax.Array], jax.Array]  # (q (S, 2), key) -> lengths (E,)
+# (policy params, key) -> steps each episode survived (E,): the scoring programs.
+Scorer = Callable[[Any, jax.Array], jax.Array]
 
 FINAL_EVAL_EPISODES = 100
 EVAL_SEED_OFFSET = 10_007  # evaluation starts never share keys with training
@@ -54,7 +56,7 @@ class Rollout:
 
 
 def episode(
-    policy: Policy,
+    policy: Act,
     params: envlib.EnvParams,
     key: jax.Array,
     steps: int,
@@ -127,7 +129,7 @@ def observation(state: envlib.State) -> jax.Array:
 
 
 def rollout(
-    policy: Policy,
+    policy: Act,
     params: envlib.EnvParams,
     key: jax.Array,
     episodes: int,
@@ -164,44 +166,45 @@ def rollout_jit(
     return rollout(act, params, key, episodes, steps, trajectory)
 
 
-def greedy_lengths(
-    config: TrainConfig, params: envlib.EnvParams, episodes: int, steps: int | None = None
-) -> GreedyEval:
-    """Pure ``(q (S, 2), key) -> episode lengths (E,)`` of the greedy table (jit or vmap it)."""
-    bins, ranges = tuple(config.bins), jnp.asarray(config.obs_range)
-
-    def lengths(q: jax.Array, key: jax.Array) -> jax.Array:
-        return rollout(greedy_policy(q, bins, ranges), params, key, episodes, steps).length
-
-    return lengths
+def survived(res: Rollout) -> jax.Array:
+    """Steps each episode survived (E,): its length, less the step that terminated it."""
+    return res.length - res.terminated.astype(res.length.dtype)
 
 
-def greedy_lengths_sharded(
-    config: TrainConfig, params: envlib.EnvParams, episodes: int, steps: int, mesh: Mesh
-) -> GreedyEval:
-    """``greedy_lengths`` with the episodes split over ``mesh`` (1-D): one share per device.
+def scorer(apply: PolicyApply, params: envlib.EnvParams, episodes: int, steps: int) -> Scorer:
+    """Pure ``(policy params, key) -> survived (E,)`` of ``episodes`` fresh episodes (jit it)."""
+
+    def score(pp: Any, key: jax.Array) -> jax.Array:
+        return survived(rollout(functools.partial(apply, pp), params, key, episodes, steps))
+
+    return score
+
+
+def scorer_sharded(
+    apply: PolicyApply, params: envlib.EnvParams, episodes: int, steps: int, mesh: Mesh
+) -> Scorer:
+    """``scorer`` with the episodes split over ``mesh`` (1-D): one share per device.
 
     The same starts (``split(key, episodes)``) and the same episodes as on one device;
     ``episodes`` must be a multiple of the mesh size.
     """
-    bins, ranges = tuple(config.bins), jnp.asarray(config.obs_range)
     axis = mesh.axis_names[0]
     host = jax.tree.map(np.asarray, params)  # constants, not arrays committed to one device
 
-    def share(q: jax.Array, keys: jax.Array) -> jax.Array:
-        policy = greedy_policy(q, bins, ranges)
+    def share(pp: Any, keys: jax.Array) -> jax.Array:
+        act = functools.partial(apply, pp)
         here = jax.tree.map(jnp.asarray, host)
-        return jax.vmap(lambda k: episode(policy, here, k, steps).length)(keys)
+        return jax.vmap(lambda k: survived(episode(act, here, k, steps)))(keys)
 
     # MJX's internal conds mix per-shard and replicated values; skip the vma type check.
     spread = jax.shard_map(
         share, mesh=mesh, in_specs=(P(), P(axis)), out_specs=P(axis), check_vma=False
     )
 
-    def lengths(q: jax.Array, key: jax.Array) -> jax.Array:
-        return spread(q, jax.random.split(key, episodes))
+    def score(pp: Any, key: jax.Array) -> jax.Array:
+        return spread(pp, jax.random.split(key, episodes))
 
-    return lengths
+    return score
 
 
 def eval_key(seed: int) -> jax.Array:
@@ -209,20 +212,20 @@ def eval_key(seed: int) -> jax.Array:
     return jax.random.key(seed + EVAL_SEED_OFFSET)
 
 
-def success_rate(length: Any, steps: int) -> Any:
-    """Fraction of episodes (last axis) that lasted the horizon ``steps``.
+def success_rate(survived_steps: Any, steps: int) -> Any:
+    """Fraction of episodes (last axis) that survived ``steps`` steps (``survived``).
 
     Host arrays give a numpy float64, traced ones a traced float32.
     """
-    return (length >= steps).mean(axis=-1)
+    return (survived_steps >= steps).mean(axis=-1)
 
 
-def greedy_summary(length: np.ndarray, steps: int) -> dict[str, Any]:
-    """The ``greedy_*`` figures of training summaries from host lengths (E,)."""
+def greedy_summary(survived_steps: np.ndarray, steps: int) -> dict[str, Any]:
+    """The ``greedy_*`` figures of training summaries from host ``survived`` (E,)."""
     return {
-        "greedy_episodes": int(length.size),
-        "greedy_success_rate": float(success_rate(length, steps)),
-        "greedy_mean_length": float(np.mean(length)),
+        "greedy_episodes": int(survived_steps.size),
+        "greedy_success_rate": float(success_rate(survived_steps, steps)),
+        "greedy_mean_length": float(np.mean(np.minimum(survived_steps, steps))),
     }
 
 
@@ -235,18 +238,19 @@ def typical_and_worst(length: np.ndarray) -> tuple[int, int]:
 def summarize(res: Rollout, control_dt: float) -> dict[str, Any]:
     """Episode statistics of a rollout (angles in degrees, displacement in cm, time in s)."""
     length = np.asarray(res.length)
+    alive = np.asarray(survived(res))  # (E,)
     return {
         "episodes": int(length.size),
         "seconds": res.steps * control_dt,
-        "median_survival_s": float(np.median(length) * control_dt),
+        "median_survival_s": float(np.median(alive) * control_dt),
         "mean_length": float(np.mean(length)),
         "min_length": int(np.min(length)),
         "max_length": int(np.max(length)),
-        "success_rate": float(success_rate(length, res.steps)),
+        "success_rate": float(success_rate(alive, res.steps)),
         # An evaluation episode is decided by its start key (no exploration): surviving
         # the first 500 steps of a longer one is surviving the paper's episode from it.
         "paper_episode_success_rate": (
-            float(success_rate(length, PAPER_EPISODE_STEPS))
+            float(success_rate(alive, PAPER_EPISODE_STEPS))
             if res.steps >= PAPER_EPISODE_STEPS
             else None
         ),

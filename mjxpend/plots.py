@@ -127,6 +127,51 @@ def _edges(n: int, half: float, scale: float) -> np.ndarray:
     return np.linspace(-half, half, n + 1) * scale
 
 
+def _action_panel(
+    ax: plt.Axes, action: np.ndarray, edges: tuple[np.ndarray, ...], cells: tuple[int, int]
+) -> None:
+    """The greedy action (C, W) on the slice, unvisited cells (NaN) in grey."""
+    c_edges, w_edges, x_edges, v_edges = edges
+    ix, iv = cells
+    ax.set_facecolor("0.85")
+    ax.pcolormesh(
+        w_edges, c_edges, action, cmap=ACTION_CMAP, vmin=0, vmax=1, edgecolors="w", linewidth=0.4
+    )
+    ax.legend(
+        handles=[
+            Patch(color=ACTION_CMAP(0), label="0: move back"),
+            Patch(color=ACTION_CMAP(1), label="1: move forward"),
+            Patch(color="0.85", label="never visited"),
+        ],
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),  # where the other panels have their colour bar
+        fontsize=8,
+        frameon=False,
+    )
+    ax.set_title(
+        f"greedy action at x ∈ [{x_edges[ix]:.2g}, {x_edges[ix + 1]:.2g}] cm, "
+        f"v ∈ [{v_edges[iv]:.2g}, {v_edges[iv + 1]:.2g}] cm/s",
+        fontsize=10,
+    )
+
+
+def _count_panel(
+    fig: plt.Figure, ax: plt.Axes, data: np.ndarray, xe: np.ndarray, ye: np.ndarray, name: str
+) -> None:
+    """Visit counts on a log colour scale, unvisited cells in grey."""
+    ax.set_facecolor("0.85")
+    positive = data[data > 0]
+    norm = (
+        LogNorm(vmin=max(positive.min(), 1), vmax=max(positive.max(), 2)) if len(positive) else None
+    )
+    mesh = ax.pcolormesh(
+        xe, ye, np.where(data > 0, data, np.nan), cmap="viridis", norm=norm, edgecolors="w",
+        linewidth=0.4,
+    )  # fmt: skip
+    fig.colorbar(mesh, ax=ax, label="updates (log scale)")
+    ax.set_title(name, fontsize=10)
+
+
 def policy_maps(
     q: np.ndarray,
     visits: np.ndarray,
@@ -146,67 +191,21 @@ def policy_maps(
     counts = visits.reshape(-1, *shape, visits.shape[-1]).sum(axis=(0, -1))  # (X, V, C, W)
     # The bin holding x = 0 (and v = 0), as ``discretize`` would index it.
     ix, iv = (min(int(np.floor(0.5 * n)), n - 1) for n in shape[:2])
-    action = action_all[ix, iv].astype(float)  # (C, W)
-    visited = counts[ix, iv] > 0
-    c_edges = _edges(shape[2], obs_range[2], 180 / np.pi)
-    w_edges = _edges(shape[3], obs_range[3], 180 / np.pi)
-    x_edges = _edges(shape[0], obs_range[0], 100.0)
-    v_edges = _edges(shape[1], obs_range[1], 100.0)
+    action = np.where(counts[ix, iv] > 0, action_all[ix, iv].astype(float), np.nan)  # (C, W)
+    c_edges = _edges(shape[2], obs_range[2], 180 / np.pi)  # [deg]
+    w_edges = _edges(shape[3], obs_range[3], 180 / np.pi)  # [deg/s]
+    x_edges = _edges(shape[0], obs_range[0], 100.0)  # [cm]
+    v_edges = _edges(shape[1], obs_range[1], 100.0)  # [cm/s]
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 8.6))
-    ax = axes[0, 0]
-    ax.set_facecolor("0.85")
-    ax.pcolormesh(
-        w_edges,
-        c_edges,
-        np.where(visited, action, np.nan),
-        cmap=ACTION_CMAP,
-        vmin=0,
-        vmax=1,
-        edgecolors="w",
-        linewidth=0.4,
-    )
-    ax.legend(
-        handles=[
-            Patch(color=ACTION_CMAP(0), label="0: move back"),
-            Patch(color=ACTION_CMAP(1), label="1: move forward"),
-            Patch(color="0.85", label="never visited"),
-        ],
-        loc="upper left",
-        bbox_to_anchor=(1.02, 1.0),  # where the other panels have their colour bar
-        fontsize=8,
-        frameon=False,
-    )
-    ax.set_title(
-        f"greedy action at x ∈ [{x_edges[ix]:.2g}, {x_edges[ix + 1]:.2g}] cm, "
-        f"v ∈ [{v_edges[iv]:.2g}, {v_edges[iv + 1]:.2g}] cm/s",
-        fontsize=10,
-    )
-
+    _action_panel(axes[0, 0], action, (c_edges, w_edges, x_edges, v_edges), (ix, iv))
     maps = (
         (axes[0, 1], counts[ix, iv], w_edges, c_edges, "visits on the same slice"),
         (axes[1, 0], counts.sum(axis=(0, 1)), w_edges, c_edges, "visits summed over x, v"),
         (axes[1, 1], counts.sum(axis=(2, 3)), v_edges, x_edges, "visits summed over c, w"),
     )
     for ax_m, data, xe, ye, name in maps:
-        ax_m.set_facecolor("0.85")
-        positive = data[data > 0]
-        norm = (
-            LogNorm(vmin=max(positive.min(), 1), vmax=max(positive.max(), 2))
-            if len(positive)
-            else None
-        )
-        mesh = ax_m.pcolormesh(
-            xe,
-            ye,
-            np.where(data > 0, data, np.nan),
-            cmap="viridis",
-            norm=norm,
-            edgecolors="w",
-            linewidth=0.4,
-        )
-        fig.colorbar(mesh, ax=ax_m, label="updates (log scale)")
-        ax_m.set_title(name, fontsize=10)
+        _count_panel(fig, ax_m, data, xe, ye, name)
     for ax_m in (axes[0, 0], axes[0, 1], axes[1, 0]):
         ax_m.set_xlabel("pole rate w [deg/s]")
         ax_m.set_ylabel("pole angle c [deg]")

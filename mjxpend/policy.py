@@ -1,14 +1,22 @@
-"""Evaluated policies as ``(params, obs) -> action``: a greedy Q-table or the LQR baseline.
+"""What a run plays: a policy, observation (4,) -> action, as a hashable apply and its params.
 
-One hashable ``MixedPolicy`` per table layout serves both controllers: which one acts
-is a traced flag of ``PolicyParams``, so every checkpoint of a layout and the LQR
-baseline share one compiled rollout (``evaluate.rollout_jit``).
+``run_policy`` is the one place that says which table of a run (a ``TrainState`` or a
+checkpoint) is the policy, and how it is read (``--mirror``, ``--fill-visits``):
+training's selection and final test, ``eval.py``, sweeps, the experiments and the
+robustness study all take their table from it. A ``Policy`` pairs a static,
+hashable-by-value apply (``TableApply``, ``LqrApply``) with traced params, so one
+compiled rollout serves every checkpoint of a layout (``evaluate.rollout_jit``).
+
+``MixedPolicy`` is one apply for both a table and the LQR, chosen by a traced flag: the
+robustness study plays every controller through one compiled program.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +26,121 @@ from flax import struct
 from mjxpend.config import TrainConfig
 from mjxpend.lqr import lqr_action
 from mjxpend.qlearning import cell_centres, greedy_policy, vote
+
+
+class PolicyApply(Protocol):
+    """``(params, obs (4,)) -> action ()``, hashable by value (a static jit argument)."""
+
+    def __call__(self, params: Any, obs: jax.Array) -> jax.Array: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class TableApply:
+    """The K stacked tables' (K * S, 2) majority greedy action (``qlearning.greedy_policy``)."""
+
+    bins: tuple[int, ...]
+    obs_range: tuple[float, ...]
+
+    def __call__(self, q: jax.Array, obs: jax.Array) -> jax.Array:
+        """Action (int32) for one observation (4,)."""
+        ranges = jnp.asarray(self.obs_range, dtype=jnp.float32)  # (4,)
+        return greedy_policy(jnp.asarray(q), self.bins, ranges)(obs)
+
+
+@dataclasses.dataclass(frozen=True)
+class LqrApply:
+    """The LQR-sign baseline: params are the gain (4,)."""
+
+    def __call__(self, gain: jax.Array, obs: jax.Array) -> jax.Array:
+        """Action (int32) for one observation (4,)."""
+        return lqr_action(obs, gain)
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """A controller, observation (4,) -> action: ``apply`` (static) with ``params`` (traced)."""
+
+    apply: PolicyApply
+    params: Any
+    description: str
+
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        """Action (int32) for one observation (4,)."""
+        return self.apply(self.params, obs)
+
+
+def table_apply(config: TrainConfig) -> TableApply:
+    """The greedy apply of ``config``'s table layout."""
+    return TableApply(tuple(config.bins), tuple(float(r) for r in config.obs_range))
+
+
+def lqr_policy(gain: jax.Array) -> Policy:
+    """The LQR baseline as a policy."""
+    return Policy(LqrApply(), jnp.asarray(gain, jnp.float32), "LQR baseline")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunArrays:
+    """The tables of a run on the host: from a ``TrainState`` or a checkpoint's arrays."""
+
+    q: np.ndarray  # (K * S, 2) the last tables
+    avg_q: np.ndarray | None  # (K * S, 2) their chunk average (absent in old checkpoints)
+    best_q: np.ndarray | None  # (K * S, 2) the table selection kept
+    best_score: float  # its selection score, -1 before any selection
+    best_env_step: int  # env steps when it was kept, -1 before
+    visits: np.ndarray | None  # (K * S, 2) update counts
+
+    @classmethod
+    def of(cls, arrays: Mapping[str, Any] | Any) -> RunArrays:
+        """From checkpoint arrays (a mapping) or a ``TrainState`` (its attributes)."""
+        get = arrays.get if isinstance(arrays, Mapping) else lambda n: getattr(arrays, n, None)
+        # Copies: a state's buffers may be donated to the next chunk.
+        host = lambda n: None if get(n) is None else np.array(get(n))  # noqa: E731
+        score, step = get("best_score"), get("best_env_step")
+        return cls(
+            q=np.array(get("q")),
+            avg_q=host("avg_q"),
+            best_q=host("best_q"),
+            best_score=-1.0 if score is None else float(np.asarray(score)),
+            best_env_step=-1 if step is None else int(np.asarray(step)),
+            visits=host("visits"),
+        )
+
+
+def has_selected(config: TrainConfig, arrays: RunArrays) -> bool:
+    """Whether the run holds a table selection kept (``--select-every``)."""
+    return config.select_every > 0 and arrays.best_q is not None and arrays.best_score >= 0
+
+
+def run_policy(config: TrainConfig, arrays: RunArrays, which: str = "selected") -> Policy:
+    """The run's policy: ``which`` of ``choices.TABLES``, read as ``config`` reads tables.
+
+    ``selected`` is the run's policy: the table selection kept when selection ran, else
+    the chunk average when the run averaged, else the last table; ``average`` is the
+    average (else the last table), which is what selection scores; ``last`` the last.
+    Tables are read by ``read_policy`` (``--mirror``, ``--fill-visits``); the selected
+    one was read so when selection scored it (mirror-averaging it again changes nothing,
+    and brings a table selected without ``--mirror`` to it).
+    """
+    apply = table_apply(config)
+    if which == "selected" and has_selected(config, arrays):
+        desc = (
+            f"selected table (selection score {arrays.best_score:.2f} at env step "
+            f"{arrays.best_env_step:,})"
+        )
+        best = arrays.best_q
+        table = mirror_average(best, config.n_states) if config.mirror else best
+        return Policy(apply, np.asarray(table, np.float32), desc)
+    read = ", mirror-averaged" if config.mirror else ""
+    read += f", cells under {config.fill_visits} visits filled" if config.fill_visits else ""
+    averaged = config.average_chunks > 0 and arrays.avg_q is not None
+    if which in ("selected", "average") and averaged:
+        desc = f"average of the tables over ~{config.average_chunks} chunks{read}"
+        source = arrays.avg_q
+    else:
+        desc, source = f"last table{read}", arrays.q
+    table = read_policy(config, source, arrays.visits)
+    return Policy(apply, np.asarray(table, np.float32), desc)
 
 
 @struct.dataclass

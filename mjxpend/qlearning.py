@@ -13,8 +13,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxpend.choices import BATCH_UPDATES, TD_OPERATORS
-
 
 def discretize(obs: jax.Array, bins: tuple[int, ...], ranges: jax.Array) -> jax.Array:
     """Flat state index (int32) of one observation (D,); values past +-range clip to edges.
@@ -55,40 +53,14 @@ def td_targets(
     next_state: jax.Array,
     terminated: jax.Array,
     gamma: jax.Array,
-    state: jax.Array | None = None,
-    action: jax.Array | None = None,
-    operator: str = "max",
-    beta: float = 0.0,
 ) -> jax.Array:
     """TD targets (B,): ``r + gamma * max_a Q(s', a)``, no bootstrap after termination.
 
     Truncated transitions bootstrap: the episode was cut by the time limit, not ended
     by the dynamics. ``next_state`` indexes the observation before auto-reset.
-    Research operators (Bellemare et al. 2016, "Increasing the action gap"), both
-    needing ``state`` and ``action``: ``consistent`` bootstraps a transition that stays
-    in its own cell from ``Q(s, a)`` instead of the max; ``advantage`` subtracts
-    ``beta * (max_b Q(s, b) - Q(s, a))`` from the target (advantage learning).
     """
-    if operator not in TD_OPERATORS:
-        raise ValueError(f"unknown TD operator {operator!r}; valid: {', '.join(TD_OPERATORS)}")
-    if operator != "max" and (state is None or action is None):
-        raise ValueError(f"the {operator} operator needs state and action")
     bootstrap = jnp.max(q[next_state], axis=-1)  # (B,)
-    if operator == "consistent":
-        bootstrap = jnp.where(next_state == state, q[state, action], bootstrap)  # (B,)
-    target = reward + gamma * jnp.where(terminated, 0.0, bootstrap)  # (B,)
-    if operator == "advantage":
-        target = target - advantage_gap(q, state, action, beta)  # (B,)
-    return target
-
-
-def advantage_gap(q: jax.Array, state: jax.Array, action: jax.Array, beta: float) -> jax.Array:
-    """(B,) ``beta * (max_b Q(s, b) - Q(s, a))``: what advantage learning takes off a target.
-
-    It widens the gap between the greedy action and the other one at the fixed point
-    (by about 1 / (1 - beta)), so aliasing inside a coarse cell flips fewer argmaxes.
-    """
-    return beta * (jnp.max(q[state], axis=-1) - q[state, action])
+    return reward + gamma * jnp.where(terminated, 0.0, bootstrap)  # (B,)
 
 
 def in_episode(done: jax.Array) -> jax.Array:
@@ -135,25 +107,21 @@ def td_update(
     target: jax.Array,
     alpha: jax.Array,
     mask: jax.Array | None = None,
-    mode: str = "sequential",
     reduce: Callable[[jax.Array], jax.Array] | None = None,
     visits: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Batched Q update; returns (new Q (S, A), per-cell sample counts (S, A)).
 
     A cell hit by ``n`` transitions of the batch moves towards the mean of their
-    targets: ``Q += rate * mean(delta)``. With ``mode="sequential"`` the rate is
-    ``1 - (1 - alpha)^n``, exactly what ``n`` paper eq. 5 updates in a row towards that
-    mean target give; with ``mode="mean"`` it is ``alpha`` (one update per cell per
-    batch). Either way one transition gives eq. 5 and duplicates never depend on which
-    writer a scatter keeps. ``mask`` drops transitions (e.g. physics faults) entirely.
+    targets: ``Q += rate * mean(delta)`` with the rate ``1 - (1 - alpha)^n``, exactly
+    what ``n`` paper eq. 5 updates in a row towards that mean target give. One
+    transition gives eq. 5 and duplicates never depend on which writer a scatter keeps.
+    ``mask`` drops transitions (e.g. physics faults) entirely.
     ``reduce`` combines the per-cell sums and counts across shards (e.g. ``psum``).
     With ``visits`` (S, A), the updates each cell had before, the rate is never below
     the sample average's ``n / (visits + 1 + n)`` (the initial value counts as one
     sample), so rarely visited cells keep learning after ``alpha`` has decayed.
     """
-    if mode not in BATCH_UPDATES:
-        raise ValueError(f"unknown batch update mode {mode!r}; valid: {', '.join(BATCH_UPDATES)}")
     mask = jnp.ones_like(target, dtype=bool) if mask is None else mask
     delta = jnp.where(mask, target - q[state, action], 0.0)  # (B,)
     weight = mask.astype(q.dtype)  # (B,)
@@ -161,13 +129,13 @@ def td_update(
     count = jnp.zeros_like(q).at[state, action].add(weight)  # (S, A)
     if reduce is not None:  # other shards' transitions reach cells this batch never touched
         delta_sum, count = reduce(delta_sum), reduce(count)
-        return _moved(q, delta_sum, count, alpha, mode, visits), count.astype(jnp.int32)
+        return _moved(q, delta_sum, count, alpha, visits), count.astype(jnp.int32)
     # Only the batch's cells move: the rate's power and the division run on B cells, not
     # on all S * A (86 -> 21 us per step at 64 envs and 12,288 cells), with the same
     # float operations per cell, so the same bits. Duplicates write the same value.
     seen = None if visits is None else visits[state, action]  # (B,)
     sums, counts = delta_sum[state, action], count[state, action]  # (B,) each
-    moved = _moved(q[state, action], sums, counts, alpha, mode, seen)  # (B,)
+    moved = _moved(q[state, action], sums, counts, alpha, seen)  # (B,)
     return q.at[state, action].set(moved), count.astype(jnp.int32)
 
 
@@ -176,12 +144,10 @@ def _moved(
     delta_sum: jax.Array,
     count: jax.Array,
     alpha: jax.Array,
-    mode: str,
     visits: jax.Array | None,
 ) -> jax.Array:
     """Q values moved by their cells' summed TD errors and sample counts (any shape)."""
-    # Sequential: n eq. 5 updates in a row (0 where count == 0); mean: one per batch.
-    rate = 1.0 - (1.0 - alpha) ** count if mode == "sequential" else alpha
+    rate = 1.0 - (1.0 - alpha) ** count  # n eq. 5 updates in a row (0 where count == 0)
     if visits is not None:
         average = count / (visits.astype(q.dtype) + 1.0 + count)
         rate = jnp.maximum(rate, average)

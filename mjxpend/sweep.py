@@ -1,10 +1,11 @@
 """Hyperparameter x seed sweeps trained as one vmapped program.
 
 Each run has its own Q-table, environments and RNG; the env params are shared. The
-whole grid advances one chunk at a time with ``vmap(chunk)``, so a 4 x 5 sweep costs
-one compilation instead of twenty. A run's score is its policy table as trained (the
-chunk average by default, ``trainer.policy_table``) on 100 of the paper's 500-step
-episodes: a sweep does not select a best table.
+whole grid advances one chunk at a time with ``vmap(chunk)`` (``loop.run_chunks``), so
+a 4 x 5 sweep costs one compilation instead of twenty. A run's score is its policy as
+``train.py`` reads it before selection (``policy.run_policy``'s ``average``: the chunk
+average by default) on 100 of the paper's 500-step episodes: a sweep does not select a
+best table.
 """
 
 from __future__ import annotations
@@ -19,14 +20,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 from mjxpend import checkpoint
 from mjxpend.checkpoint import prepare_dir
-from mjxpend.config import ConfigError, TrainConfig, validate
-from mjxpend.evaluate import FINAL_EVAL_EPISODES, eval_key, greedy_lengths, success_rate
-from mjxpend.policy import read_policy
-from mjxpend.trainer import Hyper, TrainState, make_train, policy_table
+from mjxpend.config import PAPER_EPISODE_STEPS, ConfigError, TrainConfig, validate
+from mjxpend.evaluate import FINAL_EVAL_EPISODES, eval_key, scorer, success_rate
+from mjxpend.loop import Chunk, ProgressBar, run_chunks
+from mjxpend.policy import RunArrays, run_policy, table_apply
+from mjxpend.trainer import Hyper, TrainState, make_train
 
 SWEEPABLE: tuple[str, ...] = ("eps_min", "alpha_min", "gamma")
 # Sweeps whose train states would exceed this are refused (24 GiB machines).
@@ -121,16 +122,20 @@ def _train_grid(config: TrainConfig, runs: list[dict], out: Path) -> list[dict]:
     t0 = time.perf_counter()
     chunk = jax.jit(jax.vmap(trainer.chunk), donate_argnums=0).lower(ts, hyper).compile()
     compile_s = time.perf_counter() - t0
-    bar = tqdm(total=config.num_chunks, unit="chunk", file=sys.stderr, desc="sweep")
+    n_runs = len(runs)
+
+    def solved(chunk: Chunk) -> dict[str, str]:
+        return {"solved": f"{int(np.asarray(chunk.state.solved).sum())}/{n_runs}"}
+
+    bar = ProgressBar(config.num_chunks, 0, 1, solved, unit="chunk")
     t_train = time.perf_counter()
-    for _ in range(config.num_chunks):
-        ts, _ = chunk(ts, hyper)
-        solved = np.asarray(ts.solved)
-        bar.update(1)
-        bar.set_postfix(solved=f"{int(solved.sum())}/{len(runs)}")
-        if config.stop_when_solved and solved.all():
-            break
-    bar.close()
+    try:
+        ts = run_chunks(
+            chunk, ts, hyper, range(config.num_chunks), [bar],
+            is_final=lambda s: config.stop_when_solved and bool(np.asarray(s.solved).all()),
+        )  # fmt: skip
+    finally:
+        bar.close()
     train_s = time.perf_counter() - t_train
     success = greedy_success_batch(
         config, trainer.params, policy_tables(config, ts), FINAL_EVAL_EPISODES
@@ -157,19 +162,19 @@ def _train_grid(config: TrainConfig, runs: list[dict], out: Path) -> list[dict]:
 
 def policy_tables(config: TrainConfig, ts: TrainState) -> np.ndarray:
     """(R, K * S, 2) each run's policy table as ``train.py`` reads it (no selection)."""
-    tables = np.asarray(policy_table(config, ts))  # (R, K * S, 2)
-    visits = np.asarray(ts.visits) if config.fill_visits else [None] * len(tables)
-    return np.stack([read_policy(config, t, v) for t, v in zip(tables, visits, strict=True)])
+    tables = {n: np.asarray(getattr(ts, n)) for n in ("q", "avg_q", "visits")}  # (R, ...)
+    runs = [RunArrays.of({n: a[i] for n, a in tables.items()}) for i in range(len(tables["q"]))]
+    return np.stack([run_policy(config, r, "average").params for r in runs])
 
 
 def greedy_success_batch(
     config: TrainConfig, params: Any, q: jax.Array, episodes: int
 ) -> np.ndarray:
     """Greedy success rate (R,) of each run's Q-table (R, S, 2) on the same starts."""
-    lengths = greedy_lengths(config, params, episodes, config.criterion_steps)
+    score = scorer(table_apply(config), params, episodes, PAPER_EPISODE_STEPS)
 
     def one(q_run: jax.Array) -> jax.Array:
-        return success_rate(lengths(q_run, eval_key(config.seed)), config.criterion_steps)
+        return success_rate(score(q_run, eval_key(config.seed)), PAPER_EPISODE_STEPS)
 
     return np.asarray(jax.jit(jax.vmap(one))(q))
 

@@ -56,14 +56,6 @@ class EnvConfig:
     init_rate_deg: float = dataclasses.field(
         default=2.0, metadata={"help": "start pole rate drawn from U(-r, r) [deg/s]"}
     )
-    init_x_cm: float = dataclasses.field(
-        default=0.0,
-        metadata={
-            "help": "start body displacement drawn from U(-a, a) [cm], feet where they "
-            "stood, so the outer x cells are visited (0: every start at the settled pose; "
-            "docs/robustness.md, 'Starts off centre')"
-        },
-    )
     angle_limit_deg: float = dataclasses.field(
         default=4.1, metadata={"help": "episode ends at |c| >= this [deg]"}
     )
@@ -76,17 +68,6 @@ class EnvConfig:
             "help": "training episodes are truncated after this many control steps "
             "(12,000 = 60 s at 5 ms; the paper's episode is 500)"
         },
-    )
-    cut_steps: float = dataclasses.field(
-        default=0.0,
-        metadata={
-            "help": "past its first --criterion-steps, a training episode is cut (truncated, "
-            "bootstrapped) at random, after this many more steps on average, so fresh "
-            "starts recur (docs/learning.md, 'Where the last 500-step misses are'); 0: off"
-        },
-    )
-    settle_s: float = dataclasses.field(
-        default=1.5, metadata={"help": "native settling before the start pose is taken [s]"}
     )
     randomize: bool = dataclasses.field(
         default=False,
@@ -149,6 +130,37 @@ class EnvConfig:
             bias=tuple(self.rand_bias),
             max_delay=self.rand_max_delay,
         )
+
+
+# Fields a stored ``EnvConfig`` may hold although they were deleted, and the value under
+# which an env stepped exactly as it does today (``config.RETIRED_FIELDS`` says more).
+RETIRED_ENV_FIELDS: dict[str, float] = {"init_x_cm": 0.0, "cut_steps": 0.0, "settle_s": 1.5}
+
+
+def check_env(env: EnvConfig) -> list[tuple[bool, str]]:
+    """(ok, message) checks of the task's fields, by what they mean (``config.validate``)."""
+    finite = {
+        name: getattr(env, name)
+        for name in ("delta_mm", "init_angle_deg", "init_rate_deg", "angle_limit_deg", "x_limit_cm")
+    }
+    return [
+        *((math.isfinite(v), f"--{n.replace('_', '-')} must be finite") for n, v in finite.items()),
+        (env.substeps > 0, f"--substeps must be positive, got {env.substeps}"),
+        (env.delta_mm > 0, f"--delta-mm must be positive, got {env.delta_mm}"),
+        (env.max_steps > 0, f"--max-steps must be positive, got {env.max_steps}"),
+        (env.angle_limit_deg > 0 and env.x_limit_cm > 0, "limits must be positive"),
+        (
+            env.init_angle_deg >= 0 and env.init_rate_deg >= 0,
+            f"start ranges must be >= 0, got --init-angle-deg {env.init_angle_deg:g} and "
+            f"--init-rate-deg {env.init_rate_deg:g}",
+        ),
+        # Such a start can terminate before the policy acts.
+        (
+            env.init_angle_deg < env.angle_limit_deg,
+            f"--init-angle-deg must be below the {env.angle_limit_deg:g} deg termination "
+            f"tilt, got {env.init_angle_deg:g}",
+        ),
+    ]
 
 
 def check_spec(spec: RangeSpec, max_delay: int) -> list[tuple[bool, str]]:

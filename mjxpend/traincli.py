@@ -139,7 +139,9 @@ def train(request: TrainRequest) -> int:
     """Train a parsed request (one run or a sweep) and print its summary; an exit code."""
     from mjxpend import cores
     from mjxpend.checkpoint import CheckpointError
-    from mjxpend.run import NothingToTrainError, StoppedBySignalError, run
+    from mjxpend.resume import NothingToTrainError
+    from mjxpend.run import run
+    from mjxpend.signals import StoppedBySignalError
     from mjxpend.sweep import plot, run_sweep
 
     config, grid, seeds = request

@@ -1,35 +1,24 @@
 """Batched tabular Q-learning on MJX environments, in the ``make_train(config)`` shape.
 
 One iteration acts in every environment, steps the physics and applies one batched
-scatter update to the shared Q-table. ``Trainer.chunk`` is a jitted ``lax.scan`` over
-``config.chunk_iters`` iterations; Python only loops over chunks.
+scatter update to the Q-tables. ``Trainer.chunk`` is a jitted ``lax.scan`` over
+``config.chunk_iters`` iterations; Python only loops over chunks (``loop.run_chunks``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import TypeVar
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
 from mjxpend import env as envlib
-from mjxpend.config import TrainConfig
-from mjxpend.qlearning import (
-    advantage_gap,
-    discretize,
-    in_episode,
-    nstep_targets,
-    select_action,
-    td_targets,
-    td_update,
-)
-
-RowsT = TypeVar("RowsT", jax.Array, np.ndarray)  # int row indices, any shape
+from mjxpend.config import PAPER_EPISODE_STEPS, SOLVED_RETURN, SOLVED_WINDOW, TrainConfig
+from mjxpend.qlearning import discretize, select_action, td_update
+from mjxpend.targets import History, batch_targets
 
 
 @struct.dataclass
@@ -39,30 +28,6 @@ class Hyper:
     eps_min: jax.Array
     alpha_min: jax.Array
     gamma: jax.Array
-
-
-@struct.dataclass
-class History:
-    """The last ``n_step`` transitions of every env (n-step targets), oldest first."""
-
-    state: jax.Array  # (n, B) int32 cell
-    action: jax.Array  # (n, B) int32
-    reward: jax.Array  # (n, B)
-    terminated: jax.Array  # (n, B) bool
-    done: jax.Array  # (n, B) bool, terminated or truncated
-    next_state: jax.Array  # (n, B) int32 cell of the pre-reset next observation
-    fault: jax.Array  # (n, B) bool physics fault
-
-    @classmethod
-    def empty(cls, n: int, b: int) -> History:
-        """An all-zero window; the trainer skips updates until it is full."""
-        ints, flags = jnp.zeros((n, b), jnp.int32), jnp.zeros((n, b), bool)
-        return cls(ints, ints, jnp.zeros((n, b), jnp.float32), flags, flags, ints, flags)
-
-    def push(self, *new: jax.Array) -> History:
-        """Drop the oldest transition and append ``new`` (fields in declaration order)."""
-        old = [getattr(self, f.name) for f in dataclasses.fields(self)]
-        return History(*(jnp.concatenate([o[1:], x[None]]) for o, x in zip(old, new, strict=True)))
 
 
 @struct.dataclass
@@ -81,9 +46,9 @@ class TrainState:
     solved_at_episode: jax.Array  # () int32, -1 until solved
     solved_at_step: jax.Array  # () int32 env steps when solved, -1 until solved
     physics_faults: jax.Array  # () int32
-    # Best-table selection (``run.py``, ``--select-every``): the table whose greedy
-    # evaluation scored highest so far; the chunk carries these through untouched.
     avg_q: jax.Array  # (K * S, 2) exponential average of q over chunks (``average_chunks``)
+    # Best-table selection (``selection.py``, ``--select-every``): the table whose greedy
+    # evaluation scored highest so far; the chunk carries these through untouched.
     best_q: jax.Array  # (K * S, 2)
     best_score: jax.Array  # () greedy success rate of best_q, -1 before any evaluation
     best_env_step: jax.Array  # () int32 env steps when best_q was taken, -1 before
@@ -110,22 +75,17 @@ def hyper_from_config(config: TrainConfig) -> Hyper:
     )
 
 
-def _shape(config: TrainConfig, steps: int) -> optax.Schedule:
-    """Unit schedule 1 -> 0 of the configured shape (optax), scaled by the caller."""
+def _decay(steps: int) -> optax.Schedule:
+    """Unit schedule 1 -> 0: exponential down to 1 % of the span at ``steps``, then 0."""
     steps = max(int(steps), 1)
-    if config.schedule == "linear":
-        return optax.linear_schedule(1.0, 0.0, steps)
-    if config.schedule == "cosine":
-        return optax.cosine_decay_schedule(1.0, steps)
-    # Exponential: down to 1% of the span at ``steps``, then clamped to 0.
     decay = optax.exponential_decay(1.0, steps, 0.01)
     return lambda t: jnp.where(t < steps, decay(t), 0.0)
 
 
 def schedules(config: TrainConfig) -> tuple[Callable, Callable]:
     """(epsilon(t, hyper), alpha(t, hyper)) as functions of transitions done."""
-    eps_shape = _shape(config, config.eps_decay_steps)
-    alpha_shape = _shape(config, config.alpha_decay_steps)
+    eps_shape = _decay(config.eps_decay_steps)
+    alpha_shape = _decay(config.alpha_decay_steps)
 
     def epsilon(t: jax.Array, hyper: Hyper) -> jax.Array:
         return hyper.eps_min + (1.0 - hyper.eps_min) * eps_shape(t)
@@ -144,22 +104,6 @@ def tables_per_shard(config: TrainConfig, num_shards: int) -> bool:
     shards; otherwise every shard holds all tables and the sums are ``psum``-ed.
     """
     return num_shards > 1 and config.tables % num_shards == 0
-
-
-def eps_floor_scales(config: TrainConfig) -> jax.Array:
-    """(B,) each env's factor on the ε floor (``--eps-spread``); all ones without it.
-
-    Spread within each table's envs, so every table learns from the same mix: env e's
-    floor falls evenly from eps_min (its table's first env) to (1 - spread) * eps_min.
-    """
-    per_table = config.num_envs // config.tables
-    rank = (jnp.arange(config.num_envs) % per_table) / max(per_table - 1, 1)  # (B,) in [0, 1]
-    return 1.0 - config.eps_spread * rank  # (B,)
-
-
-def policy_table(config: TrainConfig, ts: TrainState) -> jax.Array:
-    """The run's policy table before selection: the chunk average, or the last table."""
-    return ts.avg_q if config.average_chunks else ts.q
 
 
 def env_step(env_state: envlib.State, actions: jax.Array, params: envlib.EnvParams) -> envlib.State:
@@ -202,136 +146,99 @@ def criterion_return(length: jax.Array, terminated: jax.Array, cap: int) -> jax.
     return jnp.minimum(full, jnp.float32(cap))
 
 
-@struct.dataclass
-class Targets:
-    """The transitions an iteration learns from, with their TD targets."""
+def count_episodes(
+    ts: TrainState, done: jax.Array, returns: jax.Array, start_steps: jax.Array
+) -> TrainState:
+    """A chunk's completed episodes (T, B), step by step in env order, into the window.
 
-    state: jax.Array  # (B,) int32 cell
-    action: jax.Array  # (B,) int32
-    target: jax.Array  # (B,)
-    keep: jax.Array  # (B,) bool, False: the transition leaves the table alone
-
-
-def one_step_targets(
-    config: TrainConfig,
-    q: jax.Array,
-    s: jax.Array,
-    actions: jax.Array,
-    nxt: envlib.State,
-    s_next: jax.Array,
-    gamma: jax.Array,
-) -> Targets:
-    """One-step TD targets (B,) of the cells ``s`` acted in, ``s_next`` reached."""
-    target = td_targets(
-        q,
-        nxt.reward,
-        s_next,
-        nxt.terminated,
-        gamma,
-        state=s,
-        action=actions,
-        operator=config.td_operator,
-        beta=config.al_beta,
-    )
-    return Targets(state=s, action=actions, target=target, keep=~nxt.physics_fault)
-
-
-def window_targets(
-    config: TrainConfig, q: jax.Array, history: History, iteration: jax.Array, gamma: jax.Array
-) -> Targets:
-    """n-step targets (B,) of a window's oldest transitions; kept once the window is full."""
-    target = nstep_targets(
-        q, history.reward, history.terminated, history.done, history.next_state, gamma
-    )
-    if config.td_operator == "advantage":
-        target = target - advantage_gap(q, history.state[0], history.action[0], config.al_beta)
-    # The oldest transition learns once the window is full, unless a physics fault lies
-    # inside its episode's part of the window.
-    faulty = jnp.any(history.fault & in_episode(history.done), axis=0)  # (B,)
-    full = iteration >= config.n_step - 1
-    return Targets(
-        state=history.state[0], action=history.action[0], target=target, keep=full & ~faulty
-    )
-
-
-def batch_targets(
-    config: TrainConfig,
-    q: jax.Array,
-    history: History | None,
-    iteration: jax.Array,
-    s: jax.Array,
-    actions: jax.Array,
-    nxt: envlib.State,
-    s_next: jax.Array,
-    gamma: jax.Array,
-) -> tuple[History | None, Targets]:
-    """(new history, batch): this step's one-step targets, or the n-step window's oldest.
-
-    ``s`` (B,) are the cells acted in, ``nxt`` the stepped envs and ``s_next`` (B,) the
-    cells of their pre-reset next observations; ``history`` is None for one-step TD.
+    ``start_steps`` is the transition count before the chunk; a solve is stamped with
+    the count after the batched step that completed it.
     """
-    if history is None:
-        return None, one_step_targets(config, q, s, actions, nxt, s_next, gamma)
-    history = history.push(
-        s,
-        actions,
-        nxt.reward,
-        nxt.terminated,
-        nxt.terminated | nxt.truncated,
-        s_next,
-        nxt.physics_fault,
+    n_envs = done.shape[1]
+    steps = start_steps + n_envs * (1 + jnp.arange(done.shape[0], dtype=jnp.int32))  # (T,)
+
+    def one_step(ts: TrainState, x: tuple[jax.Array, ...]) -> tuple[TrainState, None]:
+        done_t, returns_t, env_steps = x
+        recent, first = update_recent(ts.recent, ts.episodes, done_t, returns_t, SOLVED_RETURN)
+        newly = (first > 0) & ~ts.solved
+        return ts.replace(
+            episodes=ts.episodes + jnp.sum(done_t).astype(jnp.int32),
+            recent=recent,
+            solved=ts.solved | newly,
+            solved_at_episode=jnp.where(newly, first, ts.solved_at_episode),
+            solved_at_step=jnp.where(newly, env_steps, ts.solved_at_step),
+        ), None
+
+    ts, _ = jax.lax.scan(one_step, ts, (done, returns, steps))
+    return ts
+
+
+@dataclasses.dataclass(frozen=True)
+class ShardAxis:
+    """Where one shard's envs sit in the batch: the identity without a mesh axis."""
+
+    name: str | None  # the ``shard_map`` axis, or None for one unsharded batch
+    n_envs: int  # the global batch
+    n_local: int  # this shard's envs
+
+    def local(self, x: jax.Array) -> jax.Array:
+        """This shard's slice of a per-env array built for the whole batch."""
+        if self.name is None:
+            return x
+        return x[jax.lax.axis_index(self.name) * self.n_local + jnp.arange(self.n_local)]
+
+    def gather(self, x: jax.Array) -> jax.Array:
+        """Per-env values (T, B_local) of every shard, in global env order (T, B)."""
+        return x if self.name is None else jax.lax.all_gather(x, self.name, axis=1, tiled=True)
+
+    def reduce(self, x: jax.Array) -> jax.Array:
+        """The sum of ``x`` over the shards."""
+        return x if self.name is None else jax.lax.psum(x, self.name)
+
+
+def shift_history(ts: TrainState, base: jax.Array) -> TrainState:
+    """The history's cells moved by ``base`` rows (a shard's block of tables <-> global)."""
+    if ts.history is None:
+        return ts
+    h = ts.history
+    return ts.replace(history=h.replace(state=h.state + base, next_state=h.next_state + base))
+
+
+def fresh_state(
+    config: TrainConfig, rows: int, env_state: envlib.State, key: jax.Array, n_local: int
+) -> TrainState:
+    """A state before any training: tables at ``q_start``, counters at zero."""
+    zero = jnp.zeros((), jnp.int32)
+    q = jnp.full((rows, 2), config.q_start, jnp.float32)
+    return TrainState(
+        q=q,
+        visits=jnp.zeros((rows, 2), jnp.int32),
+        env_state=env_state,
+        key=key,
+        iteration=zero,
+        env_steps=zero,
+        episodes=zero,
+        recent=jnp.zeros((SOLVED_WINDOW,), jnp.float32),
+        solved=jnp.array(False),
+        solved_at_episode=zero - 1,
+        solved_at_step=zero - 1,
+        physics_faults=zero,
+        avg_q=q,
+        best_q=q,
+        best_score=jnp.float32(-1.0),
+        best_env_step=zero - 1,
+        history=History.empty(config.n_step, n_local) if config.n_step > 1 else None,
     )
-    return history, window_targets(config, q, history, iteration, gamma)
-
-
-def mirror_rows(rows: RowsT, n_states: int) -> RowsT:
-    """Rows of the mirror cells, (x, v, c, w) -> (-x, -v, -c, -w), in the same table.
-
-    Cell ``s`` of a table of ``n_states`` cells mirrors to ``n_states - 1 - s`` (as
-    ``policy.mirror_cells``); table ``k``'s block of rows stays table ``k``'s. Plain
-    arithmetic: numpy rows too (the native peer's).
-    """
-    return rows - 2 * (rows % n_states) + (n_states - 1)
-
-
-def mirrored_targets(
-    config: TrainConfig,
-    q: jax.Array,
-    history: History | None,
-    iteration: jax.Array,
-    s: jax.Array,
-    actions: jax.Array,
-    nxt: envlib.State,
-    s_next: jax.Array,
-    gamma: jax.Array,
-) -> Targets:
-    """``batch_targets``'s batch (B,) seen in the mirror (``--mirror-updates``).
-
-    The mirror cells, the other action, the same rewards and ends: ``history`` is the
-    window ``batch_targets`` returned (None for one-step TD), and the targets bootstrap
-    from the mirror cells' values.
-    """
-    n = config.n_states
-    if history is None:
-        twin_s, twin_next = mirror_rows(s, n), mirror_rows(s_next, n)
-        return one_step_targets(config, q, twin_s, 1 - actions, nxt, twin_next, gamma)
-    twin = history.replace(
-        state=mirror_rows(history.state, n),
-        action=1 - history.action,
-        next_state=mirror_rows(history.next_state, n),
-    )
-    return window_targets(config, q, twin, iteration, gamma)
 
 
 @dataclasses.dataclass(frozen=True)
 class Trainer:
-    """The compiled pieces of a training run."""
+    """The pure pieces of a training run (jit them at the top: ``run.make_programs``)."""
 
     config: TrainConfig
     params: envlib.EnvParams
     init: Callable[[jax.Array], TrainState]
     chunk: Callable[[TrainState, Hyper], tuple[TrainState, StepLog]]
-    train: Callable[[jax.Array, Hyper], tuple[TrainState, StepLog]]
 
 
 def make_train(
@@ -340,22 +247,22 @@ def make_train(
     axis_name: str | None = None,
     num_shards: int = 1,
 ) -> Trainer:
-    """Build init/chunk/train functions for ``config`` (not yet jitted).
+    """Build the init and chunk functions of ``config`` (not yet jitted).
 
-    With ``axis_name`` the functions run per shard inside ``shard_map``: each shard
-    steps ``num_envs / num_shards`` environments, the TD sums and counts are summed
-    over the axis and completed episodes gathered, so every shard keeps the same table
-    and the run follows the same update semantics as one unsharded batch.
+    With ``axis_name`` they run per shard inside ``shard_map`` and each shard steps
+    ``num_envs / num_shards`` environments. When the shards split the tables evenly
+    (``tables_per_shard``) each shard holds only the tables its own envs learn into;
+    otherwise every shard holds them all and the TD sums and counts are summed over the
+    axis. Completed episodes are gathered once per chunk, so either way the run is the
+    one an unsharded batch of the same global size makes.
     """
     params = envlib.make_params(config.env) if params is None else params
-    # A random cut never shortens the part of an episode the paper's criterion counts.
-    params = params.replace(cut_after=config.criterion_steps)
     bins = tuple(config.bins)
     ranges = jnp.asarray(config.obs_range, dtype=jnp.float32)  # (4,)
     n_envs = config.num_envs
     if n_envs % num_shards:
         raise ValueError(f"num_envs {n_envs} is not divisible by {num_shards} shards")
-    n_local = n_envs // num_shards
+    axis = ShardAxis(axis_name, n_envs, n_envs // num_shards)
     own_tables = axis_name is not None and tables_per_shard(config, num_shards)
     # With own tables a shard holds only its K / D tables, indexed from its first row.
     rows = config.table_rows // num_shards if own_tables else config.table_rows
@@ -364,20 +271,6 @@ def make_train(
     # Env e learns into table e // (B / tables): its cells start at that table's first row.
     envs_per_table = n_envs // config.tables
     table_offset = (jnp.arange(n_envs) // envs_per_table) * config.n_states  # (B,)
-    eps_scale = eps_floor_scales(config)  # (B,)
-
-    def local(x: jax.Array) -> jax.Array:
-        """This shard's slice of a per-env array built for the whole batch."""
-        if axis_name is None:
-            return x
-        return x[jax.lax.axis_index(axis_name) * n_local + jnp.arange(n_local)]
-
-    def gather(x: jax.Array) -> jax.Array:
-        """Per-env values (T, B_local) of every shard, in global env order (T, B)."""
-        return x if axis_name is None else jax.lax.all_gather(x, axis_name, axis=1, tiled=True)
-
-    def reduce(x: jax.Array) -> jax.Array:
-        return x if axis_name is None else jax.lax.psum(x, axis_name)
 
     def env_params() -> envlib.EnvParams:
         # Host (numpy) params become trace-time constants: the multi-process path needs it.
@@ -386,58 +279,29 @@ def make_train(
     def batch_cells(obs: jax.Array) -> jax.Array:
         """Row of each env's own table (B_local,) for observations (B_local, 4)."""
         # A shard's first env opens its first table, so the local offsets are table_offset's.
-        offset = table_offset[:n_local] if own_tables else local(table_offset)
+        offset = table_offset[: axis.n_local] if own_tables else axis.local(table_offset)
         return offset + cells(obs)
 
     def init(key: jax.Array) -> TrainState:
         k_env, k_train = jax.random.split(key)
         env_state = jax.vmap(envlib.reset, in_axes=(0, None))(
-            local(jax.random.split(k_env, n_envs)), env_params()
+            axis.local(jax.random.split(k_env, n_envs)), env_params()
         )
-        zero = jnp.zeros((), jnp.int32)
-        q = jnp.full((rows, 2), config.q_start, jnp.float32)
-        return TrainState(
-            q=q,
-            visits=jnp.zeros((rows, 2), jnp.int32),
-            env_state=env_state,
-            key=k_train,
-            iteration=zero,
-            env_steps=zero,
-            episodes=zero,
-            recent=jnp.zeros((config.solved_window,), jnp.float32),
-            solved=jnp.array(False),
-            solved_at_episode=zero - 1,
-            solved_at_step=zero - 1,
-            physics_faults=zero,
-            avg_q=q,
-            best_q=q,
-            best_score=jnp.float32(-1.0),
-            best_env_step=zero - 1,
-            history=History.empty(config.n_step, n_local) if config.n_step > 1 else None,
-        )
+        return fresh_state(config, rows, env_state, k_train, axis.n_local)
 
     def iteration(ts: TrainState, hyper: Hyper) -> tuple[TrainState, StepLog]:
         key, k_act = jax.random.split(ts.key)
         eps = epsilon_fn(ts.env_steps, hyper)  # () the schedule at the eps_min floor
         alpha = alpha_fn(ts.env_steps, hyper)
         s = batch_cells(envlib.policy_obs(ts.env_state))  # (B,) what the policy sees
-        env_eps, eps_axis = eps, None  # one epsilon for every env
-        if config.eps_spread:
-            floors = hyper.replace(eps_min=hyper.eps_min * local(eps_scale))  # (B_local,)
-            env_eps, eps_axis = epsilon_fn(ts.env_steps, floors), 0  # (B_local,)
-        actions = jax.vmap(select_action, in_axes=(0, 0, eps_axis))(
-            local(jax.random.split(k_act, n_envs)), ts.q[s], env_eps
+        actions = jax.vmap(select_action, in_axes=(0, 0, None))(
+            axis.local(jax.random.split(k_act, n_envs)), ts.q[s], eps
         )  # (B,)
         nxt = env_step(ts.env_state, actions, env_params())
         s_next = batch_cells(envlib.policy_final_obs(nxt))  # (B,) pre-reset next state
         history, batch = batch_targets(
             config, ts.q, ts.history, ts.iteration, s, actions, nxt, s_next, hyper.gamma
         )
-        if config.mirror_updates:  # (2B,): every transition and its mirror image
-            twin = mirrored_targets(
-                config, ts.q, history, ts.iteration, s, actions, nxt, s_next, hyper.gamma
-            )
-            batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch, twin)
         q, count = td_update(
             ts.q,
             batch.state,
@@ -445,12 +309,11 @@ def make_train(
             batch.target,
             alpha,
             mask=batch.keep,
-            mode=config.batch_update,
-            reduce=None if own_tables or axis_name is None else reduce,
+            reduce=None if own_tables or axis_name is None else axis.reduce,
             visits=ts.visits if config.count_alpha else None,
         )
         done = nxt.terminated | nxt.truncated  # (B,)
-        returns = criterion_return(nxt.episode_length, nxt.terminated, config.criterion_steps)
+        returns = criterion_return(nxt.episode_length, nxt.terminated, PAPER_EPISODE_STEPS)
         returns = jnp.where(done, returns, 0.0)  # (B,)
         ts = ts.replace(
             q=q,
@@ -464,58 +327,23 @@ def make_train(
         log = StepLog(done=done, returns=returns, fault=nxt.physics_fault, epsilon=eps, alpha=alpha)
         return ts, log
 
-    def count_episodes(ts: TrainState, log: StepLog, start_steps: jax.Array) -> TrainState:
-        """The chunk's completed episodes, step by step in env order, into the window.
-
-        Done once per chunk, after the scan: sharded, the episodes of every shard cross
-        the axis in one gather per chunk instead of one per step.
-        """
-        done, returns = gather(log.done), gather(log.returns)  # (T, B)
-        steps = start_steps + n_envs * (1 + jnp.arange(done.shape[0], dtype=jnp.int32))  # (T,)
-
-        def one_step(ts: TrainState, x: tuple[jax.Array, ...]) -> tuple[TrainState, None]:
-            done_t, returns_t, env_steps = x
-            recent, first = update_recent(
-                ts.recent, ts.episodes, done_t, returns_t, config.solved_return
-            )
-            newly = (first > 0) & ~ts.solved
-            return ts.replace(
-                episodes=ts.episodes + jnp.sum(done_t).astype(jnp.int32),
-                recent=recent,
-                solved=ts.solved | newly,
-                solved_at_episode=jnp.where(newly, first, ts.solved_at_episode),
-                solved_at_step=jnp.where(newly, env_steps, ts.solved_at_step),
-            ), None
-
-        ts, _ = jax.lax.scan(one_step, ts, (done, returns, steps))
-        faults = jnp.sum(gather(log.fault)).astype(jnp.int32)
-        return ts.replace(physics_faults=ts.physics_faults + faults)
-
-    def shift_history(ts: TrainState, sign: int) -> TrainState:
-        """Move the history's cells between global rows (the state) and this shard's rows.
-
-        The state keeps global rows, so a checkpoint resumes on any number of shards;
-        inside the chunk a shard indexes its own block of tables from row 0.
-        """
-        if not own_tables or ts.history is None:
-            return ts
-        base = sign * jax.lax.axis_index(axis_name) * rows
-        h = ts.history
-        return ts.replace(history=h.replace(state=h.state + base, next_state=h.next_state + base))
-
     def chunk(ts: TrainState, hyper: Hyper) -> tuple[TrainState, StepLog]:
         start_steps = ts.env_steps
-        ts = shift_history(ts, -1)
+        # The state keeps global rows, so a checkpoint resumes on any number of shards;
+        # inside the chunk a shard with its own tables indexes them from row 0.
+        base = jax.lax.axis_index(axis_name) * rows if own_tables else None
+        if base is not None:
+            ts = shift_history(ts, -base)
         ts, log = jax.lax.scan(lambda c, _: iteration(c, hyper), ts, None, config.chunk_iters)
-        ts = count_episodes(shift_history(ts, 1), log, start_steps)
+        if base is not None:
+            ts = shift_history(ts, base)
+        # Sharded, the episodes of every shard cross the axis once per chunk, not per step.
+        done, returns = axis.gather(log.done), axis.gather(log.returns)  # (T, B)
+        ts = count_episodes(ts, done, returns, start_steps)
+        faults = jnp.sum(axis.gather(log.fault)).astype(jnp.int32)
+        ts = ts.replace(physics_faults=ts.physics_faults + faults)
         if config.average_chunks:
             ts = ts.replace(avg_q=ts.avg_q + (ts.q - ts.avg_q) / config.average_chunks)
         return ts, log
 
-    def train(key: jax.Array, hyper: Hyper) -> tuple[TrainState, StepLog]:
-        def body(ts: TrainState, _: None) -> tuple[TrainState, StepLog]:
-            return chunk(ts, hyper)
-
-        return jax.lax.scan(body, init(key), None, config.num_chunks)
-
-    return Trainer(config=config, params=params, init=init, chunk=chunk, train=train)
+    return Trainer(config=config, params=params, init=init, chunk=chunk)

@@ -19,6 +19,7 @@ import numpy as np
 
 from mjxpend import env as envlib
 from mjxpend import evaluate
+from mjxpend.cli import one_line
 from mjxpend.evaluate import PolicyApply
 
 NO_GL = "video skipped: no OpenGL backend (install Debian libosmesa6 and set MUJOCO_GL=osmesa)"
@@ -159,5 +160,5 @@ def record(
     except ImportError:
         return NO_FFMPEG
     except (RuntimeError, OSError) as err:  # e.g. no ffmpeg binary, or a broken pipe to it
-        return f"video skipped: MP4 encoding failed ({' '.join(str(err).split())[:200]})"
+        return f"video skipped: MP4 encoding failed ({one_line(err, 200)})"
     return None

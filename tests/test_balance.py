@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from helpers import EVAL_SHAPE
 
-from mjxpend import checkpoint, cli, evalcli, traincli
+from mjxpend import cli, evalcli, traincli
 from mjxpend.config import (
     PAPER_EPISODE_STEPS,
     PAPER_PRESET_BINS,
@@ -23,7 +23,7 @@ from mjxpend.config import (
 )
 from mjxpend.evaluate import typical_and_worst
 from mjxpend.lqr import lqr_action
-from mjxpend.policy import fill_rare_cells, lqr_cell_table, read_policy
+from mjxpend.policy import RunArrays, fill_rare_cells, lqr_cell_table, read_policy, run_policy
 from mjxpend.qlearning import cell_centres, discretize, greedy_policy, vote
 from mjxpend.trainer import criterion_return
 
@@ -142,9 +142,7 @@ def test_fill_rare_cells_grows_rings_and_keeps_a_table_without_rare_cells() -> N
 
 
 def test_the_run_reads_its_tables_with_its_fill(tiny_trainer: SimpleNamespace) -> None:
-    """``run.read_table``: the gathered table, filled from the run's visits when asked."""
-    from mjxpend.run import read_table
-
+    """``run_policy`` of a state: the gathered table, filled from its visits when asked."""
     config = dataclasses.replace(tiny_trainer.config, mirror=False)  # the fill alone
     k, n = config.tables, config.n_states
     q = np.zeros((k * n, 2), np.float32)
@@ -153,10 +151,11 @@ def test_the_run_reads_its_tables_with_its_fill(tiny_trainer: SimpleNamespace) -
     visits = np.full((k * n, 2), 100, np.int32)
     visits[::n] = 0
     ts = tiny_trainer.init(jax.random.key(0))
-    ts = ts.replace(visits=jnp.asarray(visits, ts.visits.dtype))
-    plain = read_table(config, ts, jnp.asarray(q))
+    ts = ts.replace(q=jnp.asarray(q), visits=jnp.asarray(visits, ts.visits.dtype))
+    plain = run_policy(config, RunArrays.of(ts), "last").params
     np.testing.assert_array_equal(plain, q)  # --fill-visits 0: the table as trained
-    filled = read_table(dataclasses.replace(config, fill_visits=10), ts, jnp.asarray(q))
+    filled_config = dataclasses.replace(config, fill_visits=10)
+    filled = run_policy(filled_config, RunArrays.of(ts), "last").params
     assert _votes(plain, n)[0] == 0 and _votes(filled, n)[0] == 1
     np.testing.assert_array_equal(_votes(filled, n)[1:], _votes(plain, n)[1:])
 
@@ -170,10 +169,8 @@ def test_each_env_learns_into_its_own_table(tiny_trainer: SimpleNamespace) -> No
     ts, _ = tiny_trainer.chunk(ts, tiny_trainer.hyper)
     visits = np.asarray(ts.visits).reshape(k, n, 2).sum(axis=(1, 2))  # (K,)
     # The n-step window is full from iteration n_step - 1 on; from then every env's
-    # oldest transition updates its own table once per step (twice with --mirror-updates:
-    # the mirror cell too, in the same table).
-    per_step = 2 if config.mirror_updates else 1
-    updates = per_step * (config.chunk_iters - config.n_step + 1) * (config.num_envs // k)
+    # oldest transition updates its own table once per step.
+    updates = (config.chunk_iters - config.n_step + 1) * (config.num_envs // k)
     assert int(ts.physics_faults) == 0
     assert visits.tolist() == [updates] * k
 
@@ -256,7 +253,6 @@ def test_eval_horizon_and_starts(tmp_path: Path) -> None:
     result = json.loads(out.read_text())
     assert result["max_steps"] == 200 and result["seconds"] == pytest.approx(1.0)
     assert (result["init_angle_deg"], result["init_rate_deg"]) == (0.2, 0.5)
-    assert result["init_x_cm"] == 0.0 == result["env"]["init_x_cm"]  # the run's: centred
     assert result["env"]["max_steps"] == 200
     # The LQR holds such small starts: every episode lasts the horizon.
     assert result["success_rate"] == 1.0
@@ -269,12 +265,10 @@ def test_eval_horizon_and_starts(tmp_path: Path) -> None:
     [
         (["--seconds", "0"], "--seconds must be in (0, 600]"),
         (["--seconds", "601"], "--seconds must be in (0, 600]"),
-        (["--init-angle-deg", "-1"], "--init-angle-deg must be >= 0"),
-        (["--init-rate-deg", "nan"], "--init-rate-deg must be >= 0"),
+        (["--init-angle-deg", "-1"], "start ranges must be >= 0, got --init-angle-deg -1"),
+        (["--init-rate-deg", "nan"], "--init-rate-deg must be finite"),
         (["--init-angle-deg", "4.1"], "below the 4.1 deg termination tilt"),
-        (["--init-x-cm", "-0.5"], "--init-x-cm must be >= 0"),
-        (["--init-x-cm", "4.2"], "below the 4.2 cm termination displacement"),
-        (["--fill-visits", "-2"], "--fill-visits must be >= 0"),
+        (["--fill-visits", "2"], "--fill-visits reads the table of a training DIR"),
         (["--seconds", "600", "--episodes", "1000"], "use fewer episodes or --seconds"),
     ],
 )
@@ -297,11 +291,12 @@ def test_chunk_average_is_the_policy(tiny_trainer: SimpleNamespace) -> None:
     assert not np.array_equal(np.asarray(ts1.avg_q), np.asarray(ts1.q))
     flat = {"q": np.asarray(ts1.q), "avg_q": np.asarray(ts1.avg_q)}
     for which in ("selected", "average"):
-        table, desc = checkpoint.choose_table(config, flat, which)
-        assert table is flat["avg_q"] and desc.startswith("average")
-    assert checkpoint.choose_table(config, flat, "last")[0] is flat["q"]
+        policy = run_policy(config, RunArrays.of(flat), which)
+        np.testing.assert_array_equal(policy.params, flat["avg_q"])
+        assert policy.description.startswith("average")
+    np.testing.assert_array_equal(run_policy(config, RunArrays.of(flat), "last").params, flat["q"])
     off = dataclasses.replace(config, average_chunks=0)
-    assert checkpoint.choose_table(off, flat, "selected")[1] == "last table"
+    assert run_policy(off, RunArrays.of(flat), "selected").description == "last table"
 
 
 @pytest.mark.parametrize("rate", [0.94, 0.95])

@@ -1,4 +1,4 @@
-"""The CPU benchmark and the greedy probe run end to end; the native peer is fair."""
+"""The CPU benchmark and the experiments run end to end; the native peer is fair."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from mjxpend import controller
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig
-from mjxpend.qlearning import advantage_gap, discretize, nstep_targets, td_update
+from mjxpend.qlearning import discretize, nstep_targets, td_targets, td_update
 from mjxpend.robot import load_model
 from mjxpend.trainer import hyper_from_config, schedules
 
@@ -125,6 +125,11 @@ def test_sps_smoke(tmp_path: Path) -> None:
     assert "ratio_train_vs_native_batched_peer" in md.read_text()
     assert "ratio_train_all_cores_vs_one" in md.read_text()
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The reporting half re-renders the saved result, measuring nothing: the same markdown.
+    md_again, png_again = tmp_path / "again.md", tmp_path / "again.png"
+    _run_bench(BENCH / "sps_report.py", str(out), f"--md={md_again}", f"--plot={png_again}")
+    assert md_again.read_text() == md.read_text()
+    assert png_again.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_native_peer_matches_jax(params1: envlib.EnvParams) -> None:
@@ -166,33 +171,39 @@ def test_native_peer_matches_jax(params1: envlib.EnvParams) -> None:
         expected = int(discretize(jnp.asarray(o), config.bins, jnp.asarray(ranges, jnp.float32)))
         assert peer.discretize_np(o.astype(np.float64), config.bins, ranges) == expected
 
-    for shape in ("linear", "exponential", "cosine"):
-        cfg = TrainConfig(env=env_config, schedule=shape)
-        eps_fn, alpha_fn = schedules(cfg)
-        hyper = hyper_from_config(cfg)
-        eps_np = peer.unit_schedule(shape, cfg.eps_decay_steps)
-        for t in (0, 1_000, cfg.eps_decay_steps // 2, cfg.eps_decay_steps, 10**6):
-            want = float(eps_fn(jnp.int32(t), hyper))
-            got = cfg.eps_final + (1.0 - cfg.eps_final) * eps_np(t)
-            assert got == pytest.approx(want, abs=1e-5), (shape, t)
-        assert float(alpha_fn(jnp.int32(0), hyper)) == pytest.approx(1.0)
-
+    # The exponential decays of epsilon and alpha (trainer._decay), past their ends too.
+    eps_fn, alpha_fn = schedules(config)
+    hyper = hyper_from_config(config)
     learner = peer.NativePeer(config)
+    eps_steps, alpha_steps = config.eps_decay_steps, config.alpha_decay_steps
+    for t in (0, 1_000, eps_steps // 2, eps_steps - 1, eps_steps, alpha_steps, 10**7):
+        learner.env_steps = t
+        assert learner.epsilon() == pytest.approx(float(eps_fn(jnp.int32(t), hyper)), abs=1e-5)
+        assert learner.alpha() == pytest.approx(float(alpha_fn(jnp.int32(t), hyper)), abs=1e-5)
+    assert learner.epsilon() == pytest.approx(config.eps_final)  # decayed: the floor
+    learner.env_steps = 0
+    assert learner.epsilon() == learner.alpha() == pytest.approx(1.0)
+
+    # One-step TD targets (the 1-env peer's), terminations and truncations mixed.
+    q = rng.normal(50.0, 5.0, (6, 2))  # (S, A)
+    reward = rng.integers(0, 2, 32).astype(np.float64)  # (B,)
+    next_state = rng.integers(0, 6, 32)  # (B,)
+    terminated = rng.random(32) < 0.3  # (B,)
+    want = td_targets(
+        jnp.asarray(q, jnp.float32),
+        jnp.asarray(reward, jnp.float32),
+        jnp.asarray(next_state),
+        jnp.asarray(terminated),
+        jnp.float32(0.9),
+    )
+    got = peer.td_targets_np(q, reward, next_state, terminated, 0.9)
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert np.all(got[terminated] == reward[terminated])  # no bootstrap after a fall
+
     learner.run(300)
     assert learner.env_steps == 300
     assert learner.episodes > 0
     assert int(learner.visits.sum()) == 300 - learner.physics_faults
-
-
-def test_native_peer_cuts_like_env() -> None:
-    """``--cut-steps`` in the peer follows ``env.random_cut``: a truncation past cut_after."""
-    model = load_model("model1")
-    k = peer.PeerConsts.from_model(model, EnvConfig(robot="model1", cut_steps=1.0), cut_after=3)
-    envs = peer.NativeEnvs(model, k, 4, np.random.default_rng(0))
-    for t in range(1, 5):  # 20 ms from a tilt of at most 1 deg: nothing terminates
-        tr = envs.step(np.full(4, t % 2))
-        assert not tr.terminated.any() and tr.truncated.any() == (t == 4)
-    assert tr.truncated.all() and (tr.episode_length == 4).all() and (envs.t == 0).all()
 
 
 def test_batched_peer_steps_like_one_env_peer() -> None:
@@ -246,25 +257,29 @@ def test_batched_peer_update_matches_jax() -> None:
     action = np.array([0, 0, 1, 0, 1, 1, 1])
     target = np.array([60.0, 40.0, 55.0, 52.0, 10.0, 45.0, 48.0])
     mask = np.array([True, True, True, True, False, True, True])
-    visits = rng.integers(0, 5, (6, 2))
-    for mode in ("sequential", "mean"):
-        for vis in (None, visits):
-            q_np = q0.copy()
-            cells, count = peer.td_update_np(q_np, state, action, target, 0.3, mask, mode, vis)
-            q_jx, count_jx = td_update(
-                jnp.asarray(q0, jnp.float32),
-                jnp.asarray(state),
-                jnp.asarray(action),
-                jnp.asarray(target, jnp.float32),
-                jnp.float32(0.3),
-                mask=jnp.asarray(mask),
-                mode=mode,
-                visits=None if vis is None else jnp.asarray(vis),
-            )
-            np.testing.assert_allclose(q_np, q_jx, rtol=1e-5, err_msg=mode)
-            full = np.zeros(q0.size, np.int64)
-            full[cells] = count
-            np.testing.assert_array_equal(full.reshape(q0.shape), count_jx)
+    # Prior visits under which the sample-average floor n / (visits + 1 + n) binds on
+    # (1, 0) (3/4 > 1 - 0.7^3) and on (0, 1) (1/2 > 0.3), not on (4, 1) (2/10 < 1 - 0.7^2).
+    visits = np.zeros((6, 2), np.int64)
+    visits[4, 1] = 7
+    moved = {}
+    for vis in (None, visits):
+        q_np = moved[vis is None] = q0.copy()
+        cells, count = peer.td_update_np(q_np, state, action, target, 0.3, mask, vis)
+        q_jx, count_jx = td_update(
+            jnp.asarray(q0, jnp.float32),
+            jnp.asarray(state),
+            jnp.asarray(action),
+            jnp.asarray(target, jnp.float32),
+            jnp.float32(0.3),
+            mask=jnp.asarray(mask),
+            visits=None if vis is None else jnp.asarray(vis),
+        )
+        np.testing.assert_allclose(q_np, q_jx, rtol=1e-5, err_msg=f"visits {vis is not None}")
+        full = np.zeros(q0.size, np.int64)
+        full[cells] = count
+        np.testing.assert_array_equal(full.reshape(q0.shape), count_jx)
+    floor = moved[False] != moved[True]  # where the visit counts changed the step
+    np.testing.assert_array_equal(floor.nonzero(), ([0, 1], [1, 0]))
     # By hand: (1, 0) moves by 1 - 0.7^3 of the mean delta of its three targets.
     q_np = q0.copy()
     peer.td_update_np(q_np, state, action, target, 0.3, mask)
@@ -288,36 +303,27 @@ def test_batched_peer_update_matches_jax() -> None:
         jnp.float32(0.9),
     )
     np.testing.assert_allclose(got, want, rtol=1e-5)
-    # The advantage-learning gap the n-step target of either trainer subtracts.
-    cells, acts = next_state[0], rng.integers(0, 2, b)
-    gap = advantage_gap(jnp.asarray(q0, jnp.float32), jnp.asarray(cells), jnp.asarray(acts), 0.9)
-    np.testing.assert_allclose(peer.advantage_gap_np(q0, cells, acts, 0.9), gap, rtol=1e-5)
 
 
 def test_batched_trainer_learns_into_its_tables() -> None:
-    """A 8-env, 2-table, 3-step NativeTrainer: every kept transition lands in its own table,
-    and with --mirror-updates its twin in the mirror cell."""
+    """A 8-env, 2-table, 3-step NativeTrainer: every kept transition lands in its own table."""
     env_config = EnvConfig(robot="model1", max_steps=20)
-    # Q starts at 0, so exactly the visited cells (returns > 0) move off it.
-    config = TrainConfig(
-        env=env_config, num_envs=8, tables=2, n_step=3, q_init=0.0, mirror_updates=True
-    )
+    config = TrainConfig(env=env_config, num_envs=8, tables=2, n_step=3)
     trainer = peer.NativeTrainer(config, physics="rollout", threads=2)
     trainer.run(40)
     assert trainer.env_steps == 320 and trainer.iteration == 40
     assert trainer.episodes >= 8  # every env truncates at 20 steps, if not earlier
-    # The 3-step window learns from iteration 2 on: 38 updates per env, and as many
-    # of its mirror twin (--mirror-updates), in the same table.
-    assert int(trainer.visits.sum()) == 2 * (38 * 8 - trainer.physics_faults)
+    assert trainer.physics_faults == 0
+    # The 3-step window learns from iteration 2 on: 38 updates per env, envs 0-3 into
+    # table 0 and envs 4-7 into table 1.
     s = config.n_states
-    half = trainer.visits.reshape(2, s, 2).sum(axis=(1, 2))  # (tables,)
-    np.testing.assert_array_equal(half, [2 * 38 * 4, 2 * 38 * 4])
-    np.testing.assert_array_equal(trainer.q > 0, trainer.visits > 0)
-    mirrored = trainer.visits.reshape(2, s, 2)[:, ::-1, ::-1]  # each cell's mirror twin's
-    np.testing.assert_array_equal(trainer.visits.reshape(2, s, 2), mirrored)
-    np.testing.assert_allclose(
-        trainer.q.reshape(2, s, 2), trainer.q.reshape(2, s, 2)[:, ::-1, ::-1]
-    )
+    per_table = trainer.visits.reshape(2, s, 2).sum(axis=(1, 2))  # (tables,)
+    np.testing.assert_array_equal(per_table, [38 * 4, 38 * 4])
+    # Q starts at 1 / (1 - gamma), the return of never falling: a cell no transition
+    # reached keeps it bit for bit, and no target (rewards <= 1) rises above it.
+    np.testing.assert_array_equal(trainer.q[trainer.visits == 0], config.q_start)
+    assert trainer.q.max() <= config.q_start * (1 + 1e-12)
+    assert 0 < int((trainer.visits > 0).sum()) <= 2 * 38 * 4
 
 
 @pytest.mark.slow  # the benchmark smoke: greedy_probe.py end to end on model2
@@ -368,11 +374,43 @@ def test_failing_starts_smoke(tmp_path: Path, tiny_run) -> None:
     assert "starts failed by more than one controller" in proc.stdout
 
 
-@pytest.mark.parametrize("flags", [["--randomize"], ["--init-x-cm", "1"]])
-def test_native_peer_refuses_what_it_does_not_simulate(flags, capsys) -> None:
-    """The peer has no randomized physics nor off-centre starts: one line, exit 2."""
+@pytest.mark.parametrize("flags", [["--n-step", "3"], ["--randomize"], ["--tables=2"]])
+def test_native_peer_refuses_train_flags(flags: list[str], capsys) -> None:
+    """The peer trains train.py's defaults only: any other train.py flag is one line, exit 2."""
     with pytest.raises(SystemExit) as exc:
         peer.main(["--robot", "model1", *flags])
     assert exc.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert "centred starts only" in err[-1] and flags[0] in err[-1]
+    captured = capsys.readouterr()
+    assert captured.out == ""  # refused before training: no result printed
+    (line,) = captured.err.strip().splitlines()
+    assert "default configuration only" in line and " ".join(flags) in line
+
+
+def test_native_peer_command_line_runs(tmp_path: Path, capsys) -> None:
+    """The flags the peer takes train the default config: one chunk of 4 envs, JSON out."""
+    out = tmp_path / "peer.json"
+    args = ["--robot", "model1", "--num-envs", "4", "--total-steps", "8", "--threads", "1"]
+    assert peer.main([*args, f"--json={out}"]) == 0
+    result = json.loads(out.read_text())
+    assert json.loads(capsys.readouterr().out) == result
+    chunk = TrainConfig().chunk_iters  # 8 steps: one chunk, run to its end
+    assert result["env_steps"] == result["budget_env_steps"] == 4 * chunk
+    assert result["num_envs"] == 4 and result["physics"] == "rollout" and result["threads"] == 1
+    assert not result["solved"] and result["solved_at_episode"] == -1
+    assert result["physics_faults"] == 0 and _positive(result["sps"])
+
+
+def test_levers_command_line() -> None:
+    """experiments/levers.py finds the benchmarks' helpers from any directory."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run(
+        [sys.executable, str(EXPERIMENTS / "levers.py"), "--help"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT / "tests",
+        env=env,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "--groups" in proc.stdout and "trajectory error" in proc.stdout

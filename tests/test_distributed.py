@@ -95,10 +95,11 @@ for d in (2, 4):
         bad = [k for k in ref if not np.array_equal(flat[k], ref[k])]
         assert not bad, (d, name, bad)
     # The evaluation split over the same devices: the same starts, the same episodes.
-    from mjxpend.evaluate import eval_key, greedy_lengths, greedy_lengths_sharded
-    q = np.asarray(st.avg_q)
-    split = jax.jit(greedy_lengths_sharded(cfg, one.params, 4, 60, mesh))(q, eval_key(0))
-    whole = jax.jit(greedy_lengths(cfg, one.params, 4, 60))(q, eval_key(0))
+    from mjxpend.evaluate import eval_key, scorer, scorer_sharded
+    from mjxpend.policy import table_apply
+    q, apply = np.asarray(st.avg_q), table_apply(cfg)
+    split = jax.jit(scorer_sharded(apply, one.params, 4, 60, mesh))(q, eval_key(0))
+    whole = jax.jit(scorer(apply, one.params, 4, 60))(q, eval_key(0))
     assert np.array_equal(np.asarray(split), np.asarray(whole)), (split, whole)
 print("identical")
 """

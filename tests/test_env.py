@@ -121,40 +121,6 @@ def test_truncation_through_step(params1, step_jit, reset_jit) -> None:
     assert int(nxt.t) == 0  # auto-reset
 
 
-def test_random_cut_only_past_cut_after_and_never_a_termination(params1, reset_jit) -> None:
-    """A cut truncates a live episode past ``cut_after``; a termination stays one."""
-    params = params1.replace(cut_prob=jnp.float32(1.0), cut_after=10)
-    state = reset_jit(jax.random.key(0), params1)
-    key = jax.random.key(1)
-    for t, terminated, want in ((10, False, False), (11, False, True), (11, True, False)):
-        nxt = state.replace(t=jnp.int32(t), terminated=jnp.array(terminated))
-        cut = envlib.random_cut(nxt, key, params)
-        assert bool(cut.truncated) == want and bool(cut.terminated) == terminated
-        assert int(cut.episode_length) == (t if want or terminated else 0)
-    never = envlib.random_cut(state.replace(t=jnp.int32(11)), key, params.replace(cut_prob=0.0))
-    assert not bool(never.truncated)
-
-
-def test_random_cut_rate_matches_cut_steps(params1, reset_jit) -> None:
-    """Past ``cut_after`` a live episode is cut with chance 1 / cut_steps per step."""
-    params = params1.replace(cut_prob=jnp.float32(1.0 / 4.0), cut_after=0)
-    state = reset_jit(jax.random.key(0), params1).replace(t=jnp.int32(1))
-    keys = jax.random.split(jax.random.key(2), 4000)
-    cuts = jax.vmap(lambda k: envlib.random_cut(state, k, params).truncated)(keys)  # (4000,)
-    assert abs(float(jnp.mean(cuts)) - 0.25) < 0.03  # 4 sigma of 4000 draws
-
-
-def test_step_cuts_with_cut_steps(step_jit, reset_jit) -> None:
-    """``cut_steps`` reaches ``step``: a cut there is a truncation with an auto-reset."""
-    config = envlib.EnvConfig(robot="model1", cut_steps=1.0)  # every step past cut_after
-    params = envlib.make_params(config).replace(cut_after=3)
-    state = reset_jit(jax.random.key(0), params)
-    for t in range(1, 5):
-        state = step_jit(state, jnp.int32(t % 2), params)
-        assert bool(state.truncated) == (t == 4) and not bool(state.terminated)
-    assert int(state.episode_length) == 4 and int(state.t) == 0
-
-
 def test_auto_reset_fresh_start_keeps_terminal_obs(params1, step_jit, reset_jit) -> None:
     """A terminating step returns the pre-reset obs in final_obs and a new random start."""
     state = reset_jit(jax.random.key(1), params1)
@@ -256,46 +222,6 @@ def test_reset_draws_within_start_range(params1, reset_jit) -> None:
     assert np.all(np.abs(w) <= float(params1.init_rate) + 1e-6)
     assert c.std() > 0.3 * float(params1.init_angle)  # genuinely random
     np.testing.assert_allclose(obs[:, 0], 0.0, atol=1e-6)
-
-
-def test_reset_off_centre_shifts_the_body_over_planted_feet(params1, reset_jit) -> None:
-    """--init-x-cm: x ~ U(±a), the controller starts from it, feet and tilt unchanged."""
-    assert params1.init_x is None  # the default traces none of it
-    shifted = params1.replace(init_x=jnp.float32(0.03))  # 3 cm
-    reset = jax.jit(envlib.reset)
-    keys = jax.random.split(jax.random.key(7), 64)
-    states = [reset(k, shifted) for k in keys]
-    x = np.array([float(s.obs[0]) for s in states])
-    assert np.all(np.abs(x) <= 0.03 + 1e-6) and x.std() > 0.3 * 0.03
-    centred = [reset_jit(k, params1) for k in keys[:4]]
-    mj = load_model("model1")
-    foot_ids = [mj.geom(f"{leg}_foot").id for leg in ("FL", "FR", "RL", "RR")]
-    feet = []
-    for s, c in zip(states[:4], centred, strict=True):
-        # The body command is the start's displacement, the joint targets its IK pose.
-        np.testing.assert_allclose(float(s.b_cmd), float(s.obs[0]), atol=1e-6)
-        want = controller.body_targets(s.b_cmd, params1.controller)
-        np.testing.assert_allclose(np.asarray(s.q_cmd), np.asarray(want), atol=1e-6)
-        # A key of its own: the pole starts as in the centred reset from the same key.
-        np.testing.assert_allclose(np.asarray(s.obs[2:]), np.asarray(c.obs[2:]), atol=1e-6)
-        for state in (s, c):
-            data = mujoco.MjData(mj)
-            data.qpos[:] = np.asarray(state.data.qpos)
-            mujoco.mj_kinematics(mj, data)
-            feet.append(data.geom_xpos[foot_ids].copy())  # (4, 3) [m]
-    for shifted_feet, centred_feet in zip(feet[::2], feet[1::2], strict=True):
-        np.testing.assert_allclose(shifted_feet, centred_feet, atol=1e-3)  # feet planted
-    # The shifted pose stands: native MuJoCo holds the body where it started for 0.25 s.
-    s = states[0]
-    data = mujoco.MjData(mj)
-    data.qpos[:] = np.asarray(s.data.qpos)
-    data.ctrl[:] = np.asarray(s.data.ctrl)
-    for _ in range(50):
-        data.qpos[params1.pole_qpos] = 0.0  # the pole held, as settle() holds it
-        data.qvel[params1.pole_dof] = 0.0
-        mujoco.mj_step(mj, data)
-    x_end = data.qpos[params1.root_qpos] - float(params1.x0)
-    assert abs(x_end - float(s.obs[0])) < 2e-3
 
 
 @pytest.mark.parametrize("robot", ["model2"])

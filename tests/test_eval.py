@@ -22,6 +22,7 @@ from helpers import EVAL_SHAPE, MJX_TIMEOUT_S
 from mjxpend import checkpoint, evalcli, perturb, plots, randomize, video
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig, make_params
+from mjxpend.policy import RunArrays, run_policy
 from mjxpend.robot import load_model, read_geometry
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -85,7 +86,7 @@ def test_eval_json_fields(evaluated: tuple[Path, dict]) -> None:
     assert result["episodes"] == 4 and result["max_steps"] == 200  # EVAL_SHAPE
     assert result["checkpoint_step"] == 100  # 800 steps / 8 envs
     # The run's policy: the chunk average (no selection ran; test_eval_table_choice).
-    assert result["table"].startswith("average of the tables")
+    assert result["policy"].startswith("average of the tables")
     assert 1 <= result["min_length"] <= result["mean_length"] <= 200
     assert 0.0 <= result["success_rate"] <= 1.0
     assert 0.0 < result["mean_abs_angle_deg"] <= result["max_abs_angle_deg"]
@@ -123,18 +124,19 @@ def test_eval_table_choice(ckpt: Path, tmp_path: Path) -> None:
     target = tmp_path / "last.json"
     args = [str(ckpt), *EVAL_SHAPE, "--no-plots", "--json", str(target)]
     assert eval_main([*args, "--table", "last"]) == 0
-    assert json.loads(target.read_text())["table"] == "last table, mirror-averaged"
+    assert json.loads(target.read_text())["policy"] == "last table, mirror-averaged"
     # Read as learned (no --mirror): the chosen arrays are the checkpoint's own.
     off = TrainConfig(env=EnvConfig(robot="model1"), select_every=0, mirror=False)
     on = dataclasses.replace(off, select_every=5)
     q, best = np.zeros((off.n_states, 2)), np.ones((off.n_states, 2))
     flat = {"q": q, "best_q": best, "best_score": np.float32(0.5), "best_env_step": 8}
-    assert checkpoint.choose_table(off, flat, "selected")[1] == "last table"
-    chosen, desc = checkpoint.choose_table(on, flat, "selected")
-    assert chosen is best and "0.50" in desc
-    assert checkpoint.choose_table(on, flat, "last")[0] is q
+    assert run_policy(off, RunArrays.of(flat), "selected").description == "last table"
+    chosen = run_policy(on, RunArrays.of(flat), "selected")
+    np.testing.assert_array_equal(chosen.params, best)
+    assert "0.50" in chosen.description
+    np.testing.assert_array_equal(run_policy(on, RunArrays.of(flat), "last").params, q)
     unscored = {**flat, "best_score": np.float32(-1.0)}
-    assert checkpoint.choose_table(on, unscored, "selected")[0] is q
+    np.testing.assert_array_equal(run_policy(on, RunArrays.of(unscored), "selected").params, q)
 
 
 def test_eval_mirror_flag(
@@ -145,7 +147,7 @@ def test_eval_mirror_flag(
     target = tmp_path / "m.json"
     args = [str(ckpt), *EVAL_SHAPE, "--no-plots", "--json", str(target), "--table", "last"]
     assert eval_main([*args, "--no-mirror"]) == 0
-    assert json.loads(target.read_text())["table"] == "last table"
+    assert json.loads(target.read_text())["policy"] == "last table"
     real_load = checkpoint.load
 
     def selected_load(*a, **kw):  # the tiny run, as if selection had kept a table
@@ -171,15 +173,16 @@ def test_eval_fill_visits_reads_rare_cells_from_their_neighbours(
     q[0] = [1.0, 0.0]  # ... but in cell 0, which training barely visited
     visits = np.full((n, 2), 100.0)
     visits[0] = 1.0
-    chosen, desc = checkpoint.choose_table(config, {"q": q, "visits": visits}, "last")
-    assert np.argmax(chosen[0]) == 1 and np.array_equal(chosen[1:], q[1:])
-    assert "under 10 visits filled" in desc
+    chosen = run_policy(config, RunArrays.of({"q": q, "visits": visits}), "last")
+    assert np.argmax(chosen.params[0]) == 1 and np.array_equal(chosen.params[1:], q[1:])
+    assert "under 10 visits filled" in chosen.description
     off = dataclasses.replace(config, fill_visits=0)
-    assert checkpoint.choose_table(off, {"q": q, "visits": visits}, "last")[0] is q
+    plain = run_policy(off, RunArrays.of({"q": q, "visits": visits}), "last").params
+    np.testing.assert_array_equal(plain, q)
     target = tmp_path / "filled.json"
     args = [str(ckpt), *EVAL_SHAPE, "--no-plots", "--json", str(target), "--fill-visits", "5"]
     assert eval_main(args) == 0
-    assert "under 5 visits filled" in json.loads(target.read_text())["table"]
+    assert "under 5 visits filled" in json.loads(target.read_text())["policy"]
 
 
 def _corrupt(ckpt: Path, tmp_path: Path, kind: str) -> Path:

@@ -11,11 +11,11 @@ import pytest
 from flax import struct
 from helpers import MJX_TIMEOUT_S, fake_rollout, run_script
 
-from mjxpend import evaluate, run, sweep
-from mjxpend.config import TrainConfig
+from mjxpend import evaluate, scoring, sweep
+from mjxpend.config import PAPER_EPISODE_STEPS, TrainConfig
 from mjxpend.env import EnvParams
 from mjxpend.lqr import lqr_action, lqr_gain
-from mjxpend.policy import mixed_policy, policy_params
+from mjxpend.policy import Policy, table_apply
 from mjxpend.robot import load_model, read_geometry
 
 HORIZON = 10
@@ -29,7 +29,7 @@ class FakeParams:
 
 
 def fake_episode(
-    policy: evaluate.Policy,
+    policy: evaluate.Act,
     params: FakeParams,
     key: jax.Array,
     steps: int,
@@ -82,7 +82,7 @@ def test_summarize_a_fake_rollout() -> None:
 
 def test_a_long_evaluation_reports_the_paper_episode_too() -> None:
     """60 s episodes: success over the horizon, and over their first 500 steps."""
-    length = jnp.array([12_000, 499, 500, 6_000], jnp.int32)  # (E,) steps survived
+    length = jnp.array([12_000, 499, 501, 6_000], jnp.int32)  # (E,) steps played
     zero = jnp.zeros(4)  # (E,) rad or m: not what this test reads
     res = evaluate.Rollout(
         length=length, terminated=length < 12_000, max_abs_angle=zero, mean_abs_angle=zero,
@@ -93,28 +93,44 @@ def test_a_long_evaluation_reports_the_paper_episode_too() -> None:
     assert got["paper_episode_success_rate"] == pytest.approx(0.75)
 
 
+def test_success_is_surviving_the_horizon_everywhere() -> None:
+    """A fall on the horizon's last step is a failure, for eval.json as for the study."""
+    length = jnp.array([500, 500, 499], jnp.int32)
+    terminated = jnp.array([False, True, True])
+    zero = jnp.zeros(3)
+    res = evaluate.Rollout(
+        length=length, terminated=terminated, max_abs_angle=zero, mean_abs_angle=zero,
+        max_abs_x=zero, physics_fault=jnp.zeros(3, bool), trajectory=None, steps=500,
+    )  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(evaluate.survived(res)), [500, 499, 498])
+    got = evaluate.summarize(res, control_dt=0.005)
+    # The robustness study counts an episode that did not terminate: the same one.
+    assert got["success_rate"] == pytest.approx(float(np.mean(~np.asarray(terminated))))
+
+
 def test_run_sweep_and_eval_roll_out_through_one_episode(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Training's evaluation, the sweep's and eval.py's all play ``evaluate.episode``."""
+    """Training's scoring, the sweep's and eval.py's all play ``evaluate.episode``."""
     monkeypatch.setattr(evaluate, "episode", fake_episode)
-    # Training's and the sweep's greedy success are measured over the criterion's episode.
-    config = TrainConfig(criterion_steps=HORIZON)
+    config = TrainConfig()
     params = FakeParams(max_steps=HORIZON)
-    good = jnp.zeros((config.n_states, 2)).at[:, 1].set(1.0)  # greedy action 1 everywhere
-    bad = jnp.zeros((config.n_states, 2)).at[:, 0].set(1.0)
-    greedy = run.make_greedy_eval(config, params, 4)
-    assert np.asarray(greedy(good, jax.random.key(0))).tolist() == [HORIZON] * 4
-    assert run.greedy_success(config, HORIZON, bad, greedy)["greedy_success_rate"] == 0.0
+    good = jnp.zeros((config.table_rows, 2)).at[:, 1].set(1.0)  # greedy action 1 everywhere
+    bad = jnp.zeros((config.table_rows, 2)).at[:, 0].set(1.0)
+    score = scoring.make_scorer(config, params, 4, HORIZON)
+    assert np.asarray(score(good, jax.random.key(0))).tolist() == [HORIZON] * 4
+    # The fake's bad episodes terminate halfway: they survive one step less.
+    assert np.asarray(score(bad, jax.random.key(0))).tolist() == [HORIZON // 2 - 1] * 4
     rates = sweep.greedy_success_batch(config, params, jnp.stack([good, bad]), 4)
     assert rates.tolist() == [1.0, 0.0]
-    pp = policy_params(config, np.asarray(good), jnp.zeros(4), "qlearning")
-    res = evaluate.rollout_jit(mixed_policy(config), pp, params, jax.random.key(0), 3)
+    policy = Policy(table_apply(config), good, "all forward")
+    res = evaluate.rollout_jit(policy.apply, policy.params, params, jax.random.key(0), 3)
     assert evaluate.summarize(res, control_dt=0.005)["success_rate"] == 1.0
+    assert PAPER_EPISODE_STEPS > HORIZON  # the sweep's episodes are the fake's too
 
 
 def test_scoring_compile_options_exist_in_this_jaxlib() -> None:
     """The run's scoring options name a real XLA:CPU option (a renamed one fails to compile)."""
-    assert run.SCORING_CPU_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
-    scored = jax.jit(lambda x: 2.0 * x, compiler_options=run.SCORING_CPU_OPTIONS)
+    assert scoring.SCORING_CPU_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
+    scored = jax.jit(lambda x: 2.0 * x, compiler_options=scoring.SCORING_CPU_OPTIONS)
     assert float(scored(jnp.float32(1.5))) == 3.0
     with pytest.raises(Exception, match="No such compile option"):
         jax.jit(lambda x: x, compiler_options={"xla_cpu_no_such_option": False})(1.0)

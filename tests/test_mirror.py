@@ -3,36 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-import math
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import MJX_TIMEOUT_S, tiny_config
+from helpers import MJX_TIMEOUT_S
 
-from mjxpend import checkpoint
 from mjxpend import env as envlib
-from mjxpend.config import (
-    RESUMABLE_FIELDS,
-    TrainConfig,
-    config_diff,
-    config_from_dict,
-    config_to_dict,
-    preset_config,
-)
-from mjxpend.policy import mirror_average, mirror_cells, read_policy
+from mjxpend.config import TrainConfig, preset_config
+from mjxpend.policy import RunArrays, mirror_average, mirror_cells, read_policy, run_policy
 from mjxpend.qlearning import discretize
-from mjxpend.trainer import (
-    History,
-    batch_targets,
-    hyper_from_config,
-    make_train,
-    mirror_rows,
-    mirrored_targets,
-    window_targets,
-)
+from mjxpend.stored import RESUMABLE_FIELDS, config_diff, config_from_dict, config_to_dict
 
 
 def test_the_mirror_cell_holds_the_negated_observation() -> None:
@@ -65,7 +47,7 @@ def test_mirror_average_is_symmetric_and_swaps_the_action() -> None:
 
 def test_read_policy_mirrors_by_default_and_not_in_the_presets() -> None:
     """The default reads mirror-averaged; the paper and randomized presets as learned."""
-    assert TrainConfig().mirror and not TrainConfig().mirror_updates
+    assert TrainConfig().mirror
     assert not preset_config("paper").mirror and not preset_config("randomized").mirror
     config = TrainConfig(bins=(4, 2, 6, 6), tables=1)
     q = np.asarray(jax.random.normal(jax.random.key(2), (config.table_rows, 2)), np.float32)
@@ -101,17 +83,17 @@ def test_stored_configs_before_mirror_read_their_tables_as_learned() -> None:
 
 
 def test_the_selected_table_is_read_mirrored_once() -> None:
-    """choose_table: a selected table stored mirrored comes back unchanged, else mirrored."""
+    """run_policy: a selected table stored mirrored comes back unchanged, else mirrored."""
     config = TrainConfig(bins=(4, 2, 6, 6), tables=1, select_every=5)
     q = np.asarray(jax.random.normal(jax.random.key(3), (config.table_rows, 2)), np.float32)
     sym = mirror_average(q, config.n_states)
     flat = {"q": q, "best_q": sym, "best_score": np.float32(0.9), "best_env_step": 8}
-    np.testing.assert_array_equal(checkpoint.choose_table(config, flat, "selected")[0], sym)
+    np.testing.assert_array_equal(run_policy(config, RunArrays.of(flat)).params, sym)
     raw = {**flat, "best_q": q}
-    np.testing.assert_array_equal(checkpoint.choose_table(config, raw, "selected")[0], sym)
-    table, desc = checkpoint.choose_table(config, flat, "last")
-    np.testing.assert_array_equal(table, sym)
-    assert desc == "last table, mirror-averaged"
+    np.testing.assert_array_equal(run_policy(config, RunArrays.of(raw)).params, sym)
+    last = run_policy(config, RunArrays.of(flat), "last")
+    np.testing.assert_array_equal(last.params, sym)
+    assert last.description == "last table, mirror-averaged"
 
 
 COMPARED_STEPS = 60  # control steps, 0.3 s
@@ -156,82 +138,3 @@ def test_the_task_is_mirror_symmetric(params1, step_jit, reset_jit) -> None:
         # rounding, the torso's settled pitch) the longer the paths run.
         gap = np.abs(obs_a + obs_b)[:COMPARED_STEPS].max(axis=0)  # (4,)
         assert (gap <= 0.02 * scale).all()
-
-
-# --mirror-updates: every transition also trains its mirror image -----------------------
-
-SMALL_BINS = (3, 2, 4, 5)  # 120 cells, an odd count in one dimension: a middle bin
-
-
-def test_mirror_rows_are_the_mirror_cells_of_each_table() -> None:
-    """Row r of table k maps to k's mirror cell; twice is the identity."""
-    n, k = math.prod(SMALL_BINS), 3
-    rows = np.arange(k * n)
-    twin = np.asarray(mirror_rows(jnp.asarray(rows), n))
-    np.testing.assert_array_equal(twin // n, rows // n)  # the same table
-    np.testing.assert_array_equal(np.asarray(mirror_rows(jnp.asarray(twin), n)), rows)
-    a = np.random.default_rng(0).normal(size=(k * n, 2))  # (K * S, 2)
-    np.testing.assert_array_equal(mirror_cells(a, n), a[twin][:, ::-1])
-
-
-def _random_batch(config: TrainConfig, b: int, seed: int) -> tuple:
-    """Cells, actions, a stepped batch's reward and ends, next cells: (B,) each."""
-    rng = np.random.default_rng(seed)
-    n = config.n_states
-    nxt = SimpleNamespace(
-        reward=jnp.asarray(rng.uniform(0, 1, b), jnp.float32),
-        terminated=jnp.asarray(rng.uniform(size=b) < 0.2),
-        physics_fault=jnp.asarray(rng.uniform(size=b) < 0.1),
-    )
-    s, s_next = (jnp.asarray(rng.integers(0, config.table_rows, b), jnp.int32) for _ in "ab")
-    s_next = s - s % n + s_next % n  # the next cell lies in the same table
-    return s, jnp.asarray(rng.integers(0, 2, b), jnp.int32), nxt, s_next
-
-
-@pytest.mark.parametrize("n_step", [1, 4])
-def test_mirrored_targets_of_a_symmetric_table_are_the_originals(n_step: int) -> None:
-    """On a mirror-symmetric table, the twin of each transition (mirror cells, the other
-    action) has the transition's own target and keep flag, one-step and n-step."""
-    config = TrainConfig(bins=SMALL_BINS, tables=2, n_step=n_step)
-    q = jax.random.normal(jax.random.key(0), (config.table_rows, 2))
-    q = jnp.asarray(mirror_average(np.asarray(q), config.n_states))  # symmetric
-    gamma, b = jnp.float32(0.99), 16
-    history = None
-    if n_step > 1:
-        history = History.empty(n_step, b)
-        for t in range(n_step):
-            s, a, nxt, s_next = _random_batch(config, b, t)
-            done = nxt.terminated | (jnp.arange(b) % 5 == t)  # some truncations too
-            history = history.push(
-                s, a, nxt.reward, nxt.terminated, done, s_next, nxt.physics_fault
-            )
-    s, a, nxt, s_next = _random_batch(config, b, 99)
-    iteration = jnp.int32(n_step)
-    if history is None:
-        _, batch = batch_targets(config, q, history, iteration, s, a, nxt, s_next, gamma)
-    else:
-        batch = window_targets(config, q, history, iteration, gamma)
-    twin = mirrored_targets(config, q, history, iteration, s, a, nxt, s_next, gamma)
-    np.testing.assert_array_equal(twin.state, mirror_rows(batch.state, config.n_states))
-    np.testing.assert_array_equal(twin.action, 1 - batch.action)
-    np.testing.assert_allclose(twin.target, batch.target, rtol=1e-6)
-    np.testing.assert_array_equal(twin.keep, batch.keep)
-    assert not np.array_equal(twin.state, batch.state)  # a real twin, not the same cells
-
-
-@pytest.mark.timeout(MJX_TIMEOUT_S)
-def test_mirror_updates_keep_the_tables_symmetric(tmp_path) -> None:
-    """From a (symmetric) all-zero start, a chunk with --mirror-updates leaves every
-    table its own mirror image, and counts each visit twice, once in each cell."""
-    # Not the optimistic 1 / (1 - gamma): from there a step that does not end the episode
-    # has the target it already holds.
-    config = tiny_config(tmp_path, mirror_updates=True, q_init=0.0)
-    trainer = make_train(config)
-    ts0 = jax.jit(trainer.init)(jax.random.key(0))
-    ts, _ = jax.jit(trainer.chunk)(ts0, hyper_from_config(config))
-    q, visits = np.asarray(ts.q), np.asarray(ts.visits)  # (K * S, 2)
-    n = config.n_states
-    assert visits.sum() == 2 * config.num_envs * (config.chunk_iters - config.n_step + 1)
-    np.testing.assert_array_equal(visits, mirror_cells(visits, n))
-    assert (q > 0.5).any()  # it learned something
-    np.testing.assert_allclose(q, mirror_cells(q, n), rtol=1e-5)

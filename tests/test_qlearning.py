@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjxpend import trainer
-from mjxpend.config import ConfigError, TrainConfig, validate
+from mjxpend.config import TrainConfig
 from mjxpend.qlearning import (
     cell_centres,
     discretize,
@@ -19,7 +16,7 @@ from mjxpend.qlearning import (
     td_targets,
     td_update,
 )
-from mjxpend.trainer import History, batch_targets, hyper_from_config, schedules, update_recent
+from mjxpend.trainer import hyper_from_config, schedules, update_recent
 
 BINS = (2, 3, 4, 5)
 RANGES = jnp.array([1.0, 1.0, 2.0, 0.5])
@@ -76,45 +73,22 @@ def test_td_targets_terminated_vs_truncated() -> None:
     np.testing.assert_allclose(np.asarray(target), [1.0, 1.0 + 0.9 * 5.0])
 
 
-def test_action_gap_operators_hand_computed() -> None:
-    """consistent bootstraps self-transitions from Q(s, a); advantage subtracts the gap."""
-    q = jnp.array([[1.0, 3.0], [5.0, 2.0]])
-    state, action = jnp.array([0, 0, 1]), jnp.array([0, 1, 1])
-    nxt = jnp.array([0, 1, 1])
-    reward, terminated, gamma = jnp.ones(3), jnp.array([False, False, True]), 0.9
-    cons = td_targets(q, reward, nxt, terminated, gamma, state, action, "consistent")
-    # Row 0 stays in cell 0: Q(0, 0) = 1 instead of max 3; row 1 leaves: max Q(1) = 5.
-    np.testing.assert_allclose(np.asarray(cons), [1.0 + 0.9 * 1.0, 1.0 + 0.9 * 5.0, 1.0])
-    adv = td_targets(q, reward, nxt, terminated, gamma, state, action, "advantage", 0.5)
-    # Gaps max_b Q(s, b) - Q(s, a): 2, 0, 3.
-    want = [1.0 + 0.9 * 3.0 - 0.5 * 2.0, 1.0 + 0.9 * 5.0, 1.0 - 0.5 * 3.0]
-    np.testing.assert_allclose(np.asarray(adv), want, rtol=1e-6)
-    with pytest.raises(ValueError, match="needs state and action"):
-        td_targets(q, reward, nxt, terminated, gamma, operator="consistent")
-
-
 def test_scatter_update_matches_hand_computed_with_duplicates() -> None:
-    """Cells hit several times move by alpha times the mean TD error of their hits."""
+    """A cell hit n times moves like n eq. 5 steps towards the mean of its targets."""
     q = jnp.array([[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]])
     state = jnp.array([0, 0, 1, 0, 2])
     action = jnp.array([1, 1, 0, 0, 1])
     target = jnp.array([3.0, 5.0, 6.0, 2.0, 9.0])
     mask = jnp.array([True, True, True, True, False])
-    new, count = td_update(q, state, action, target, jnp.float32(0.5), mask, mode="mean")
+    new, count = td_update(q, state, action, target, jnp.float32(0.5), mask)
     want = np.array(q)
-    want[0, 1] = 1.0 + 0.5 * ((3.0 - 1.0) + (5.0 - 1.0)) / 2  # one step of the mean error
+    want[0, 1] = 1.0 + (1 - 0.5**2) * (4.0 - 1.0)  # two hits towards their mean target 4
     want[1, 0] = 2.0 + 0.5 * (6.0 - 2.0)
     want[0, 0] = 0.0 + 0.5 * (2.0 - 0.0)
     np.testing.assert_allclose(np.asarray(new), want)  # masked (2, 1) untouched
     np.testing.assert_array_equal(np.asarray(count), [[1, 2], [1, 0], [0, 0]])
-    # Sequential: two hits move like two eq. 5 steps towards their mean target (4.0).
-    seq, _ = td_update(q, state, action, target, jnp.float32(0.5), mask, mode="sequential")
-    want[0, 1] = 1.0 + (1 - 0.5**2) * (4.0 - 1.0)
-    np.testing.assert_allclose(np.asarray(seq), want)
-    twice = 1.0 + 0.5 * (4.0 - 1.0)
-    assert float(seq[0, 1]) == pytest.approx(twice + 0.5 * (4.0 - twice))
-    with pytest.raises(ValueError, match="unknown batch update mode"):
-        td_update(q, state, action, target, jnp.float32(0.5), mode="max")
+    twice = 1.0 + 0.5 * (4.0 - 1.0)  # the same as two eq. 5 updates in a row
+    assert float(new[0, 1]) == pytest.approx(twice + 0.5 * (4.0 - twice))
 
 
 def test_count_alpha_keeps_rare_cells_at_the_sample_average() -> None:
@@ -137,8 +111,7 @@ def test_count_alpha_keeps_rare_cells_at_the_sample_average() -> None:
     assert float(plain[0, 1]) == pytest.approx(10.0 + (1 - 0.99**2) * 5.0)
 
 
-@pytest.mark.parametrize("mode", ["sequential", "mean"])
-def test_batch_cells_update_equals_the_whole_table_update(mode: str) -> None:
+def test_batch_cells_update_equals_the_whole_table_update() -> None:
     """Moving only the batch's cells gives the bits of moving every cell of the table.
 
     ``reduce`` (identity here, ``psum`` across shards) takes the whole-table path.
@@ -151,7 +124,7 @@ def test_batch_cells_update_equals_the_whole_table_update(mode: str) -> None:
     mask = jax.random.uniform(keys[4], (64,)) > 0.2
     visits = jnp.arange(80, dtype=jnp.int32).reshape(40, 2) % 7
     for seen in (None, visits):
-        args = (q, state, action, target, jnp.float32(0.03), mask, mode)
+        args = (q, state, action, target, jnp.float32(0.03), mask)
         local, n_local = td_update(*args, visits=seen)
         whole, n_whole = td_update(*args, visits=seen, reduce=lambda x: x)
         np.testing.assert_array_equal(np.asarray(local), np.asarray(whole))
@@ -181,39 +154,18 @@ def test_solved_window_counts_in_completion_order() -> None:
 
 
 def test_schedules_reach_their_floor() -> None:
-    """Each decay shape starts at 1 and ends at the floor (epsilon and alpha)."""
-    for shape in ("linear", "exponential", "cosine"):
-        config = TrainConfig(schedule=shape, eps_decay_steps=100, alpha_decay_steps=200)
-        hyper = hyper_from_config(config)
-        epsilon, alpha = schedules(config)
-        assert float(epsilon(jnp.int32(0), hyper)) == pytest.approx(1.0)
-        assert float(alpha(jnp.int32(0), hyper)) == pytest.approx(1.0)
-        assert float(epsilon(jnp.int32(100), hyper)) == pytest.approx(config.eps_final, abs=1e-2)
-        assert float(epsilon(jnp.int32(10_000), hyper)) == pytest.approx(config.eps_final)
-        assert float(alpha(jnp.int32(10_000), hyper)) == pytest.approx(config.alpha_final)
-        mid = float(epsilon(jnp.int32(50), hyper))
-        assert config.eps_final < mid < 1.0
-
-
-def test_eps_spread_floors_fall_evenly_within_each_table() -> None:
-    """--eps-spread: every table's envs share one mix of ε floors, eps_min down to
-    (1 - spread) * eps_min; without it every env explores at eps_min."""
-    config = TrainConfig(num_envs=8, tables=2, eps_spread=1.0)
-    scales = np.asarray(trainer.eps_floor_scales(config))
-    np.testing.assert_allclose(scales, [1, 2 / 3, 1 / 3, 0, 1, 2 / 3, 1 / 3, 0], atol=1e-6)
-    half = np.asarray(trainer.eps_floor_scales(TrainConfig(num_envs=8, tables=2, eps_spread=0.5)))
-    np.testing.assert_allclose(half[:4], [1, 5 / 6, 2 / 3, 0.5], atol=1e-6)
-    assert (np.asarray(trainer.eps_floor_scales(TrainConfig(num_envs=8, tables=2))) == 1).all()
-    # Late in training each env sits at its own floor; early on all start near 1.
-    epsilon, _ = schedules(config)
+    """The exponential decays start at 1 and end at the floor (epsilon and alpha)."""
+    config = TrainConfig(eps_decay_steps=100, alpha_decay_steps=200)
     hyper = hyper_from_config(config)
-    floors = hyper.replace(eps_min=hyper.eps_min * jnp.asarray(scales))
-    late = np.asarray(epsilon(jnp.int32(10**8), floors))
-    np.testing.assert_allclose(late, config.eps_final * scales, atol=1e-6)
-    assert (np.asarray(epsilon(jnp.int32(0), floors)) == 1.0).all()
-    for bad in (-0.1, 1.5):
-        with pytest.raises(ConfigError, match="--eps-spread"):
-            validate(TrainConfig(eps_spread=bad))
+    epsilon, alpha = schedules(config)
+    assert float(epsilon(jnp.int32(0), hyper)) == pytest.approx(1.0)
+    assert float(alpha(jnp.int32(0), hyper)) == pytest.approx(1.0)
+    assert float(epsilon(jnp.int32(100), hyper)) == pytest.approx(config.eps_final, abs=1e-2)
+    assert float(epsilon(jnp.int32(10_000), hyper)) == pytest.approx(config.eps_final)
+    assert float(alpha(jnp.int32(10_000), hyper)) == pytest.approx(config.alpha_final)
+    mid = float(epsilon(jnp.int32(50), hyper))
+    # Exponential: 1 % of the span left at the end, 10 % at half of it.
+    assert mid == pytest.approx(config.eps_final + (1 - config.eps_final) * 0.1, rel=1e-4)
 
 
 def test_nstep_targets_hand_computed() -> None:
@@ -238,36 +190,3 @@ def test_nstep_targets_hand_computed() -> None:
     np.testing.assert_allclose(
         np.asarray(one), np.asarray(td_targets(q, reward[0], nxt[0], terminated[0], g))
     )
-
-
-def test_nstep_advantage_learning_takes_the_gap_off_the_oldest_transition() -> None:
-    """With n-step targets, advantage learning subtracts beta * gap at the window's oldest cell."""
-    q = jnp.array([[1.0, 3.0], [5.0, 2.0], [0.0, 4.0]])
-    history = History(
-        state=jnp.array([[0, 1], [2, 2]]),  # (n=2, B=2), oldest first
-        action=jnp.array([[0, 0], [1, 1]]),
-        reward=jnp.ones((2, 2)),
-        terminated=jnp.zeros((2, 2), bool),
-        done=jnp.zeros((2, 2), bool),
-        next_state=jnp.array([[2, 2], [1, 0]]),
-        fault=jnp.zeros((2, 2), bool),
-    )
-    stepped = SimpleNamespace(  # the fields of an env State that batch_targets reads
-        reward=jnp.ones(2),
-        terminated=jnp.zeros(2, bool),
-        truncated=jnp.zeros(2, bool),
-        physics_fault=jnp.zeros(2, bool),
-    )
-    cells, acts, nxt = jnp.array([1, 0]), jnp.array([1, 0]), jnp.array([0, 1])
-
-    def targets(operator: str) -> np.ndarray:
-        config = TrainConfig(n_step=2, td_operator=operator, al_beta=0.5)
-        args = (q, history, jnp.asarray(5), cells, acts, stepped, nxt, 0.9)
-        _, batch = batch_targets(config, *args)
-        return np.asarray(batch.target)
-
-    # After the push the oldest transitions are env 0 in cell 2 taking action 1 (gap 0)
-    # and env 1 in cell 2 taking action 1 (gap 0): advantage learning changes nothing.
-    np.testing.assert_allclose(targets("advantage"), targets("max"), rtol=1e-6)
-    history = history.replace(action=jnp.array([[0, 0], [0, 0]]))  # now gap 4 - 0 = 4
-    np.testing.assert_allclose(targets("advantage"), targets("max") - 0.5 * 4.0, rtol=1e-6)

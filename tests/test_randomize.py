@@ -18,7 +18,7 @@ import pytest
 from helpers import MJX_TIMEOUT_S, SMALL
 
 from mjxpend import env as envlib
-from mjxpend import perturb, randomize
+from mjxpend import perturb, randomize, study
 from mjxpend.config import ConfigError, TrainConfig, validate
 from mjxpend.env import EnvConfig
 from mjxpend.randomize import Physics
@@ -243,7 +243,7 @@ def test_informed_lqr_knows_length_bias_and_delay() -> None:
     params = envlib.make_params(EnvConfig(robot="model1"))
     perts = perturb.grid(jax.random.key(0), params, table, episodes=1)
     length, dt = 0.6, 0.005
-    known = perturb.informed(perts, length, dt)
+    known = study.informed(perts, length, dt)
     unique, _ = perturb.cells(table)
     for c, cell in enumerate(unique):
         name, value = cell if cell is not None else ("", 0.0)
@@ -278,7 +278,7 @@ def test_study_runs_every_controller_on_the_same_starts() -> None:
         for f in perturb.model_factors("model1")
         if f.name in ("pole_length", "delay")
     )
-    _, results, starts = perturb.run_study(
+    _, results, starts = study.run_study(
         mixed_policy(cfg), controllers, params, geom, 1.0, 3, 0, lambda _: None,
         table=small, with_starts=True,
     )  # fmt: skip

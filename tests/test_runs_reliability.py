@@ -26,7 +26,9 @@ from hypothesis import strategies as st
 from mjxpend import checkpoint, distributed, evalcli, evalrun, metrics, traincli
 from mjxpend.checkpoint import LockError
 from mjxpend.config import ConfigError, TrainConfig, validate
-from mjxpend.run import NothingToTrainError, StopFlag, StoppedBySignalError, run
+from mjxpend.resume import NothingToTrainError
+from mjxpend.run import run
+from mjxpend.signals import StopFlag, StoppedBySignalError
 
 CHUNK = 8 * 25  # env steps per chunk of the tiny config
 
@@ -277,7 +279,8 @@ def test_eval_reads_the_newest_complete_checkpoint_while_training_writes(tmp_pat
     ns = parser.parse_args([str(out), "--no-plots", "--out-dir", str(tmp_path / "e")])
     with checkpoint.dir_lock(out):  # as a running train.py holds it
         target = evalrun.resolve(ns)
-    assert target.step == 100 and target.q is not None and float(target.q[0, 0]) == 1.5
+    assert target.step == 100 and target.policy is not None
+    assert float(target.policy.params[0, 0]) == 1.5
     assert (partial / "state" / "half").exists()  # eval cleans up nothing of the writer's
 
 
@@ -439,7 +442,7 @@ def test_train_flags_give_a_config_or_one_line_exit_2(argv: list[str]) -> None:
     if kind == "ok":
         config = value.config
         assert validate(config) is config
-        floats = [*config.obs_range, config.solved_return, config.env.delta_mm]
+        floats = [*config.obs_range, config.env.delta_mm, config.env.init_angle_deg]
         assert all(np.isfinite(floats)) and 0 <= config.seed <= 2**30
         assert (value.grid is None) == (value.seeds is None)
 

@@ -10,14 +10,16 @@ import numpy as np
 import pytest
 from helpers import MJX_TIMEOUT_S, fake_rollout, run_script, tiny_config, tiny_flags
 
-from mjxpend import checkpoint, evaluate, traincli
+from mjxpend import checkpoint, evaluate, scoring, traincli
 from mjxpend import run as run_module
-from mjxpend.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
+from mjxpend.config import PAPER_EPISODE_STEPS, ConfigError, TrainConfig
 from mjxpend.env import make_params
 from mjxpend.evaluate import rollout
 from mjxpend.policy import read_policy
 from mjxpend.qlearning import greedy_policy
-from mjxpend.run import run, select_best
+from mjxpend.run import run
+from mjxpend.selection import select_best
+from mjxpend.stored import RETIRED_AT, config_from_dict, config_to_dict
 from mjxpend.trainer import TrainState, hyper_from_config, make_train
 
 pytestmark = pytest.mark.timeout(MJX_TIMEOUT_S)
@@ -44,7 +46,7 @@ def test_learning_smoke(tmp_path) -> None:
         ts, _ = chunk(ts, hyper)
     ranges = jnp.asarray(config.obs_range)
     key = jax.random.key(99)
-    steps = config.criterion_steps  # the paper's episode, not the 60 s training one
+    steps = PAPER_EPISODE_STEPS  # the paper's episode, not the 60 s training one
     learned = rollout(greedy_policy(ts.q, config.bins, ranges), trainer.params, key, 32, steps)
     coin = rollout(lambda o: (o[3] > 1e9).astype(jnp.int32), trainer.params, key, 32, steps)
     learned_len = float(np.mean(np.asarray(learned.length)))
@@ -105,10 +107,9 @@ def test_cli_smoke_writes_outputs(tmp_path) -> None:
         (["--bins", "1000,1000,1000,1000"], "GiB"),
         (["--bins", "a,b"], "comma-separated ints"),
         (["--fill-visits", "-1"], "--fill-visits must be >= 0"),
-        (["--cut-steps", "0.5"], "--cut-steps must be 0 (off) or >= 1"),
-        (["--cut-steps", "nan"], "--cut-steps must be 0 (off) or >= 1"),
-        (["--init-x-cm", "4.2"], "--init-x-cm must be in [0, --x-limit-cm 4.2)"),
-        (["--init-x-cm", "-1"], "--init-x-cm must be in [0, --x-limit-cm 4.2)"),
+        (["--init-angle-deg", "4.1"], "--init-angle-deg must be below the 4.1 deg"),
+        (["--delta-mm", "inf"], "--delta-mm must be finite"),
+        (["--cut-steps", "10"], "unrecognized arguments"),  # a deleted lever
         (["--no-such-flag"], "unrecognized arguments"),
     ],
 )
@@ -213,6 +214,10 @@ def _bare_state(q: jax.Array, env_steps: int) -> TrainState:
     )  # fmt: skip
 
 
+# A layout of 3 cells read as learned: selection scores the state's last table as it is.
+BARE = TrainConfig(bins=(1, 1, 3, 1), tables=1, mirror=False, average_chunks=0, select_every=1)
+
+
 def test_selection_keeps_the_best_table() -> None:
     """select_best keeps a table that ties or beats the best score, as its own copy."""
     scores = iter([0.5, 0.25, 0.5])
@@ -223,15 +228,15 @@ def test_selection_keeps_the_best_table() -> None:
         return jnp.where(jnp.arange(4) < 4 * next(scores), 500, 10)  # (4,) lengths
 
     ts = _bare_state(jnp.full((3, 2), 1.0), env_steps=10)
-    ts, score = select_best(ts, fake_eval, seed=0, chunk=0, max_steps=500)
+    ts, score = select_best(BARE, ts, fake_eval, 0, 500)
     assert score == 0.5 and float(ts.best_score) == 0.5 and int(ts.best_env_step) == 10
     assert ts.best_q.unsafe_buffer_pointer() != ts.q.unsafe_buffer_pointer()
     ts = ts.replace(q=jnp.full((3, 2), 2.0), env_steps=jnp.int32(20))
-    ts, score = select_best(ts, fake_eval, seed=0, chunk=1, max_steps=500)
+    ts, score = select_best(BARE, ts, fake_eval, 1, 500)
     assert score == 0.25 and int(ts.best_env_step) == 10  # worse: the old table stays
     np.testing.assert_array_equal(ts.best_q, np.full((3, 2), 1.0))
     ts = ts.replace(q=jnp.full((3, 2), 3.0), env_steps=jnp.int32(30))
-    ts, _ = select_best(ts, fake_eval, seed=0, chunk=2, max_steps=500)
+    ts, _ = select_best(BARE, ts, fake_eval, 2, 500)
     assert int(ts.best_env_step) == 30  # a tie goes to the newer table
     np.testing.assert_array_equal(ts.best_q, np.full((3, 2), 3.0))
     # Each evaluation draws its own starts.
@@ -245,9 +250,9 @@ def test_selection_tie_goes_to_the_newer_table_at_any_score() -> None:
         return jnp.where(jnp.arange(100) < 97, 500, 10)  # (100,) lengths: 0.97
 
     ts = _bare_state(jnp.full((3, 2), 1.0), env_steps=10)
-    ts, score = select_best(ts, fake_eval, seed=0, chunk=0, max_steps=500)
+    ts, score = select_best(BARE, ts, fake_eval, 0, 500)
     ts = ts.replace(q=jnp.full((3, 2), 2.0), env_steps=jnp.int32(20))
-    ts, again = select_best(ts, fake_eval, seed=0, chunk=1, max_steps=500)
+    ts, again = select_best(BARE, ts, fake_eval, 1, 500)
     assert score == again == pytest.approx(0.97)
     assert int(ts.best_env_step) == 20
     np.testing.assert_array_equal(ts.best_q, np.full((3, 2), 2.0))
@@ -298,13 +303,13 @@ def test_selection_waits_for_its_start_and_plays_its_own_horizon(tmp_path, monke
         horizons.append(steps)  # traced once per program
         return _fake_episode(policy, params, key, steps, record, disturb)
 
-    def counting_eval(config, params, episodes, steps=None, mesh=None):
+    def counting_eval(config, params, episodes, steps, mesh=None):
         built.append((episodes, steps))
         return real_make(config, params, episodes, steps, mesh)
 
-    real_make = run_module.make_greedy_eval
+    real_make = run_module.make_scorer
     monkeypatch.setattr(evaluate, "episode", recording_episode)
-    monkeypatch.setattr(run_module, "make_greedy_eval", counting_eval)
+    monkeypatch.setattr(run_module, "make_scorer", counting_eval)
     per_chunk = 8 * 25  # env steps per chunk of tiny_config
     config = tiny_config(
         tmp_path,
@@ -320,7 +325,7 @@ def test_selection_waits_for_its_start_and_plays_its_own_horizon(tmp_path, monke
     # Due at chunks 2 and 4 (every 2nd); chunk 2 is before the start; chunk 5 is the last.
     assert scored == [4 * per_chunk, 5 * per_chunk]
     steps = round(2.5 / float(make_params(config.env).control_dt))
-    assert steps == config.criterion_steps
+    assert steps == PAPER_EPISODE_STEPS
     assert set(horizons) == {steps} and built == [(100, steps)]
     assert summary["greedy_episodes"] == 100 and "balance_success_rate" in summary
 
@@ -331,7 +336,7 @@ def test_the_final_test_calls_selections_program_in_batches(tmp_path, monkeypatc
     built: list[tuple[int, int]] = []
     starts: list[np.ndarray] = []
 
-    def counting_eval(config, params, episodes, steps=None, mesh=None):
+    def counting_eval(config, params, episodes, steps, mesh=None):
         built.append((episodes, steps))
         inner = real_make(config, params, episodes, steps, mesh)
 
@@ -341,14 +346,14 @@ def test_the_final_test_calls_selections_program_in_batches(tmp_path, monkeypatc
 
         return evaluate_
 
-    real_make = run_module.make_greedy_eval
+    real_make = run_module.make_scorer
     monkeypatch.setattr(evaluate, "episode", _fake_episode)
-    monkeypatch.setattr(run_module, "make_greedy_eval", counting_eval)
+    monkeypatch.setattr(run_module, "make_scorer", counting_eval)
     config = tiny_config(
         tmp_path, select_every=1, select_episodes=20, select_seconds=2.5, total_steps=8 * 25
     )
     steps = round(2.5 / float(make_params(config.env).control_dt))  # the paper's episode
-    assert run_module.final_horizon(config, float(make_params(config.env).control_dt)) == steps
+    assert scoring.final_horizon(config, float(make_params(config.env).control_dt)) == steps
     summary = run(config)
     assert built == [(20, steps)]
     assert summary["greedy_episodes"] == 100 and "balance_success_rate" in summary
@@ -361,17 +366,28 @@ def test_the_final_test_calls_selections_program_in_batches(tmp_path, monkeypatc
     assert built == [(20, steps), (30, steps)]
 
 
-def test_q_init_defaults_to_the_largest_return() -> None:
-    """Without --q-init the table starts at 1/(1-gamma), the return of never failing."""
+def test_q_starts_at_the_largest_return() -> None:
+    """Every table entry starts at 1/(1-gamma), the return of never failing (optimistic)."""
     assert TrainConfig().q_start == pytest.approx(100.0)
     assert TrainConfig(gamma=0.995).q_start == pytest.approx(200.0)
-    assert TrainConfig(gamma=0.995, q_init=7.0).q_start == 7.0
-    back = config_from_dict(config_to_dict(TrainConfig(q_init=None)))
-    assert back.q_init is None and back.q_start == pytest.approx(100.0)
+
+
+def test_stored_configs_with_deleted_fields_load_where_they_trained_as_today() -> None:
+    """A checkpoint's config may hold fields deleted since: at today's behaviour they are
+    dropped; any other value is refused by name, pointing at the commit that had them."""
+    stored = config_to_dict(TrainConfig())
+    old = {**stored, "schedule": "exponential", "q_init": None, "keep_checkpoints": 7}
+    old["env"] = {**stored["env"], "init_x_cm": 0.0, "cut_steps": 0.0, "settle_s": 1.5}
+    assert config_from_dict(old) == TrainConfig()
+    for field, value in (("td_operator", "advantage"), ("eps_spread", 0.5), ("q_init", 7.0)):
+        with pytest.raises(ConfigError, match=f"{field} = .*{RETIRED_AT}"):
+            config_from_dict({**stored, field: value})
+    with pytest.raises(ConfigError, match=f"env.cut_steps = 500.0.*{RETIRED_AT}"):
+        config_from_dict({**stored, "env": {**stored["env"], "cut_steps": 500.0}})
 
 
 def test_an_evaluation_compiled_aside_plays_as_its_jit() -> None:
-    """``run.CompiledAside``: the program compiled on a worker thread returns what the
+    """``scoring.CompiledAside``: the program compiled on a worker thread returns what the
     jitted function does; a function without ``lower`` is called as is; a compile
     error is raised by the call, on the caller's thread."""
     config = TrainConfig(bins=(3, 2, 4, 5), tables=2)
@@ -382,10 +398,10 @@ def test_an_evaluation_compiled_aside_plays_as_its_jit() -> None:
 
     q = np.arange(config.table_rows * 2, dtype=np.float32).reshape(-1, 2)  # (K * S, 2)
     key = jax.random.key(7)
-    aside = run_module.CompiledAside(jax.jit(lengths), config)
+    aside = scoring.CompiledAside(jax.jit(lengths), config)
     np.testing.assert_array_equal(aside(q, key), jax.jit(lengths)(q, key))
-    plain = run_module.CompiledAside(lengths, config)
+    plain = scoring.CompiledAside(lengths, config)
     np.testing.assert_array_equal(plain(q, key), lengths(q, key))
-    broken = run_module.CompiledAside(jax.jit(lambda q, key: q @ jnp.ones(3)), config)
+    broken = scoring.CompiledAside(jax.jit(lambda q, key: q @ jnp.ones(3)), config)
     with pytest.raises(TypeError):
         broken(q, key)

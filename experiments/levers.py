@@ -7,7 +7,11 @@ pole free). Its trajectory is compared, at every control boundary, with a native
 MuJoCo reference in float64: the default Newton solver with 100 iterations (50 line
 search), 1 ms timestep, otherwise the same MJCF.
 
-python benchmarks/levers.py --json levers.json --md levers.md
+A physics-accuracy study, not a speed benchmark (those are in ``benchmarks/``); its
+saved run is ``experiments/results/levers.*``:
+
+python experiments/levers.py --json experiments/results/levers.json \
+    --md experiments/results/levers.md
 """
 
 from __future__ import annotations
@@ -19,17 +23,27 @@ import time
 from pathlib import Path
 from typing import Any
 
-import common  # also applies the project's XLA flags before JAX starts
-import jax
-import jax.numpy as jnp
-import mujoco
-import numpy as np
-from mujoco import mjx
-from native_peer import PeerConsts, body_targets_np, observe_np
+# The study borrows the benchmarks' helpers (timing, tables, the native ports) as the
+# package ``benchmarks``: a path entry of the benchmarks folder would shadow
+# ``experiments/common.py`` with its own ``common``. A script's path entry is its own
+# folder, so the repository root goes first (and this checkout's ``mjxpend`` with it).
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
 
-from mjxpend.choices import ROBOTS
-from mjxpend.env import EnvConfig
-from mjxpend.robot import load_model
+from benchmarks import common  # noqa: E402  (also applies the project's XLA flags before JAX)
+
+# isort: split
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+from benchmarks.native_peer import PeerConsts, body_targets_np, observe_np  # noqa: E402
+from mjxpend.choices import ROBOTS  # noqa: E402
+from mjxpend.env import EnvConfig  # noqa: E402
+from mjxpend.robot import load_model  # noqa: E402
 
 REF_ITERATIONS = 100
 REF_LS_ITERATIONS = 50  # MuJoCo's default
