@@ -67,6 +67,7 @@ def probe(
             "epsilon": float(chunk.log.epsilon[-1]),
             "alpha": float(chunk.log.alpha[-1]),
             "solved_at_episode": int(ts.solved_at_episode),
+            "solved_at_step": int(ts.solved_at_step),
             "greedy_success_rate": greedy["greedy_success_rate"],
             "greedy_mean_length": greedy["greedy_mean_length"],
             "last_table_success_rate": last["greedy_success_rate"],

@@ -107,7 +107,6 @@ def td_update(
     target: jax.Array,
     alpha: jax.Array,
     mask: jax.Array | None = None,
-    reduce: Callable[[jax.Array], jax.Array] | None = None,
     visits: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Batched Q update; returns (new Q (S, A), per-cell sample counts (S, A)).
@@ -116,42 +115,25 @@ def td_update(
     targets: ``Q += rate * mean(delta)`` with the rate ``1 - (1 - alpha)^n``, exactly
     what ``n`` paper eq. 5 updates in a row towards that mean target give. One
     transition gives eq. 5 and duplicates never depend on which writer a scatter keeps.
-    ``mask`` drops transitions (e.g. physics faults) entirely.
-    ``reduce`` combines the per-cell sums and counts across shards (e.g. ``psum``).
-    With ``visits`` (S, A), the updates each cell had before, the rate is never below
-    the sample average's ``n / (visits + 1 + n)`` (the initial value counts as one
-    sample), so rarely visited cells keep learning after ``alpha`` has decayed.
+    ``mask`` drops transitions (e.g. physics faults) entirely. With ``visits`` (S, A),
+    the updates each cell had before, the rate is never below the sample average's
+    ``n / (visits + 1 + n)`` (the initial value counts as one sample), so rarely visited
+    cells keep learning after ``alpha`` has decayed.
     """
     mask = jnp.ones_like(target, dtype=bool) if mask is None else mask
     delta = jnp.where(mask, target - q[state, action], 0.0)  # (B,)
     weight = mask.astype(q.dtype)  # (B,)
     delta_sum = jnp.zeros_like(q).at[state, action].add(delta)  # (S, A)
     count = jnp.zeros_like(q).at[state, action].add(weight)  # (S, A)
-    if reduce is not None:  # other shards' transitions reach cells this batch never touched
-        delta_sum, count = reduce(delta_sum), reduce(count)
-        return _moved(q, delta_sum, count, alpha, visits), count.astype(jnp.int32)
     # Only the batch's cells move: the rate's power and the division run on B cells, not
-    # on all S * A (86 -> 21 us per step at 64 envs and 12,288 cells), with the same
-    # float operations per cell, so the same bits. Duplicates write the same value.
-    seen = None if visits is None else visits[state, action]  # (B,)
+    # on all S * A (86 -> 21 us per step at 64 envs and 12,288 cells). Duplicates write
+    # the same value.
     sums, counts = delta_sum[state, action], count[state, action]  # (B,) each
-    moved = _moved(q[state, action], sums, counts, alpha, seen)  # (B,)
-    return q.at[state, action].set(moved), count.astype(jnp.int32)
-
-
-def _moved(
-    q: jax.Array,
-    delta_sum: jax.Array,
-    count: jax.Array,
-    alpha: jax.Array,
-    visits: jax.Array | None,
-) -> jax.Array:
-    """Q values moved by their cells' summed TD errors and sample counts (any shape)."""
-    rate = 1.0 - (1.0 - alpha) ** count  # n eq. 5 updates in a row (0 where count == 0)
+    rate = 1.0 - (1.0 - alpha) ** counts  # (B,) n eq. 5 updates in a row
     if visits is not None:
-        average = count / (visits.astype(q.dtype) + 1.0 + count)
-        rate = jnp.maximum(rate, average)
-    return q + rate * delta_sum / jnp.maximum(count, 1.0)
+        rate = jnp.maximum(rate, counts / (visits[state, action].astype(q.dtype) + 1.0 + counts))
+    moved = q[state, action] + rate * sums / jnp.maximum(counts, 1.0)  # (B,)
+    return q.at[state, action].set(moved), count.astype(jnp.int32)
 
 
 def vote(rows: jax.Array) -> jax.Array:

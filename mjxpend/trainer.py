@@ -18,7 +18,7 @@ from flax import struct
 from mjxpend import env as envlib
 from mjxpend.config import PAPER_EPISODE_STEPS, SOLVED_RETURN, SOLVED_WINDOW, TrainConfig
 from mjxpend.qlearning import discretize, select_action, td_update
-from mjxpend.targets import History, batch_targets
+from mjxpend.targets import History, Targets, batch_targets
 
 
 @struct.dataclass
@@ -101,7 +101,7 @@ def tables_per_shard(config: TrainConfig, num_shards: int) -> bool:
 
     Env e learns into table e // (B / K) alone, so when the shards split the K tables
     evenly every table lives on the shard that steps its envs, and no TD sum crosses
-    shards; otherwise every shard holds all tables and the sums are ``psum``-ed.
+    shards; otherwise every shard holds all tables and learns every shard's transitions.
     """
     return num_shards > 1 and config.tables % num_shards == 0
 
@@ -191,6 +191,10 @@ class ShardAxis:
         """Per-env values (T, B_local) of every shard, in global env order (T, B)."""
         return x if self.name is None else jax.lax.all_gather(x, self.name, axis=1, tiled=True)
 
+    def gather_batch(self, x: jax.Array) -> jax.Array:
+        """Per-env values (B_local, ...) of every shard, in global env order (B, ...)."""
+        return x if self.name is None else jax.lax.all_gather(x, self.name, axis=0, tiled=True)
+
     def reduce(self, x: jax.Array) -> jax.Array:
         """The sum of ``x`` over the shards."""
         return x if self.name is None else jax.lax.psum(x, self.name)
@@ -252,9 +256,10 @@ def make_train(
     With ``axis_name`` they run per shard inside ``shard_map`` and each shard steps
     ``num_envs / num_shards`` environments. When the shards split the tables evenly
     (``tables_per_shard``) each shard holds only the tables its own envs learn into;
-    otherwise every shard holds them all and the TD sums and counts are summed over the
-    axis. Completed episodes are gathered once per chunk, so either way the run is the
-    one an unsharded batch of the same global size makes.
+    otherwise every shard holds them all and every step's transitions (a few numbers per
+    env, not the tables) are gathered, so each shard makes the whole batch's update.
+    Completed episodes are gathered once per chunk, so either way the run is the one an
+    unsharded batch of the same global size makes.
     """
     params = envlib.make_params(config.env) if params is None else params
     bins = tuple(config.bins)
@@ -264,6 +269,8 @@ def make_train(
         raise ValueError(f"num_envs {n_envs} is not divisible by {num_shards} shards")
     axis = ShardAxis(axis_name, n_envs, n_envs // num_shards)
     own_tables = axis_name is not None and tables_per_shard(config, num_shards)
+    # Otherwise every shard holds every table and learns every shard's transitions.
+    shared_tables = axis_name is not None and not own_tables
     # With own tables a shard holds only its K / D tables, indexed from its first row.
     rows = config.table_rows // num_shards if own_tables else config.table_rows
     epsilon_fn, alpha_fn = schedules(config)
@@ -272,9 +279,15 @@ def make_train(
     envs_per_table = n_envs // config.tables
     table_offset = (jnp.arange(n_envs) // envs_per_table) * config.n_states  # (B,)
 
-    def env_params() -> envlib.EnvParams:
+    def env_params(env_steps: jax.Array | None = None) -> envlib.EnvParams:
+        """The env params; with ``--curriculum-steps``, the starts at ``env_steps``."""
         # Host (numpy) params become trace-time constants: the multi-process path needs it.
-        return jax.tree.map(jnp.asarray, params)
+        p = jax.tree.map(jnp.asarray, params)
+        if not config.curriculum_steps or env_steps is None:
+            return p
+        # The start ranges grow from upright to the full ones over the curriculum.
+        grown = jnp.minimum(1.0, env_steps.astype(jnp.float32) / config.curriculum_steps)
+        return p.replace(init_angle=p.init_angle * grown, init_rate=p.init_rate * grown)
 
     def batch_cells(obs: jax.Array) -> jax.Array:
         """Row of each env's own table (B_local,) for observations (B_local, 4)."""
@@ -282,10 +295,30 @@ def make_train(
         offset = table_offset[: axis.n_local] if own_tables else axis.local(table_offset)
         return offset + cells(obs)
 
+    def with_copies(batch: Targets, sharing: jax.Array) -> Targets:
+        """The batch to learn: while ``sharing``, every transition into every table.
+
+        While sharing, each of this shard's tables learns every env's transitions in its
+        own copy of the cell; afterwards each table learns only from its own envs. The
+        tables therefore start identical and diverge after the split.
+        """
+        own = jax.tree.map(axis.gather_batch, batch) if shared_tables else batch
+        own = own.replace(keep=own.keep & ~sharing)
+        every = jax.tree.map(axis.gather_batch, batch)  # (B,) global env order
+        blocks = rows // config.n_states  # the tables this shard holds
+        base = config.n_states * jnp.arange(blocks)[:, None]  # (blocks, 1) their first rows
+        copies = Targets(
+            state=(every.state % config.n_states + base).reshape(-1),  # (blocks * B,)
+            action=jnp.tile(every.action, blocks),
+            target=jnp.tile(every.target, blocks),
+            keep=jnp.tile(every.keep & sharing, blocks),
+        )
+        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), own, copies)
+
     def init(key: jax.Array) -> TrainState:
         k_env, k_train = jax.random.split(key)
         env_state = jax.vmap(envlib.reset, in_axes=(0, None))(
-            axis.local(jax.random.split(k_env, n_envs)), env_params()
+            axis.local(jax.random.split(k_env, n_envs)), env_params(jnp.zeros((), jnp.int32))
         )
         return fresh_state(config, rows, env_state, k_train, axis.n_local)
 
@@ -297,11 +330,15 @@ def make_train(
         actions = jax.vmap(select_action, in_axes=(0, 0, None))(
             axis.local(jax.random.split(k_act, n_envs)), ts.q[s], eps
         )  # (B,)
-        nxt = env_step(ts.env_state, actions, env_params())
+        nxt = env_step(ts.env_state, actions, env_params(ts.env_steps))
         s_next = batch_cells(envlib.policy_final_obs(nxt))  # (B,) pre-reset next state
         history, batch = batch_targets(
             config, ts.q, ts.history, ts.iteration, s, actions, nxt, s_next, hyper.gamma
         )
+        if config.share_steps:  # before the split every table learns every transition
+            batch = with_copies(batch, ts.env_steps < config.share_steps)
+        elif shared_tables:  # every shard learns the whole batch into its copy of the tables
+            batch = jax.tree.map(axis.gather_batch, batch)  # (B,) in global env order
         q, count = td_update(
             ts.q,
             batch.state,
@@ -309,7 +346,6 @@ def make_train(
             batch.target,
             alpha,
             mask=batch.keep,
-            reduce=None if own_tables or axis_name is None else axis.reduce,
             visits=ts.visits if config.count_alpha else None,
         )
         done = nxt.terminated | nxt.truncated  # (B,)

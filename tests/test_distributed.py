@@ -66,7 +66,9 @@ from mjxpend import checkpoint, distributed
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig
 from mjxpend.trainer import hyper_from_config, make_train
-cfg = TrainConfig(env=EnvConfig(robot="model1"), num_envs=8, tables=4, n_step=3,
+import sys
+tables = int(sys.argv[1])
+cfg = TrainConfig(env=EnvConfig(robot="model1"), num_envs=8, tables=tables, n_step=3,
                   chunk_iters=25, average_chunks=4, eps_decay_steps=2000)
 hyper = hyper_from_config(cfg)
 one = make_train(cfg)
@@ -89,7 +91,9 @@ for d in (2, 4):
         single, _ = chunk(single, hyper)
     for _ in range(2):
         st, _ = chunk_fn(st, h)
-    assert st.q.sharding.spec == distributed.P(distributed.AXIS), st.q.sharding
+    # 4 tables: each shard holds its own; 1 table: every shard learns the gathered batch.
+    own = distributed.P(distributed.AXIS) if tables % d == 0 else distributed.P()
+    assert st.q.sharding.spec == own, st.q.sharding
     for name, got in (("sharded", st), ("resumed on one device", single)):
         flat = checkpoint.flatten_state(got)
         bad = [k for k in ref if not np.array_equal(flat[k], ref[k])]
@@ -106,14 +110,16 @@ print("identical")
 
 
 @pytest.mark.slow  # three compiles in a 4-device process: minutes under load
-def test_sharded_trainer_is_bit_identical_to_one_device() -> None:
-    """The default every-core training (cores.py) learns exactly what one device learns.
+@pytest.mark.parametrize("tables", [4, 1])
+def test_sharded_trainer_is_bit_identical_to_one_device(tables: int) -> None:
+    """The default every-core training (cores.py) learns exactly what one device learns:
+    with a table per shard, and with one table every shard learns (the batch gathered).
 
     Under train.py's code generation: with the tests' elemental emitters the sharded and
     the one-device physics round differently (seen: every ``env_state.data`` field).
     """
     out = subprocess.run(
-        [sys.executable, "-c", SHARDED_VS_ONE],
+        [sys.executable, "-c", SHARDED_VS_ONE, str(tables)],
         cwd=ROOT, capture_output=True, text=True, timeout=MJX_TIMEOUT_S * 3,
         env=train_codegen_env(),
     )  # fmt: skip

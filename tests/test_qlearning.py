@@ -111,27 +111,6 @@ def test_count_alpha_keeps_rare_cells_at_the_sample_average() -> None:
     assert float(plain[0, 1]) == pytest.approx(10.0 + (1 - 0.99**2) * 5.0)
 
 
-def test_batch_cells_update_equals_the_whole_table_update() -> None:
-    """Moving only the batch's cells gives the bits of moving every cell of the table.
-
-    ``reduce`` (identity here, ``psum`` across shards) takes the whole-table path.
-    """
-    keys = jax.random.split(jax.random.key(5), 5)
-    q = jax.random.normal(keys[0], (40, 2)) * 10.0 + 100.0
-    state = jax.random.randint(keys[1], (64,), 0, 12)  # few cells: many duplicates
-    action = jax.random.randint(keys[2], (64,), 0, 2)
-    target = jax.random.normal(keys[3], (64,)) * 5.0 + 100.0
-    mask = jax.random.uniform(keys[4], (64,)) > 0.2
-    visits = jnp.arange(80, dtype=jnp.int32).reshape(40, 2) % 7
-    for seen in (None, visits):
-        args = (q, state, action, target, jnp.float32(0.03), mask)
-        local, n_local = td_update(*args, visits=seen)
-        whole, n_whole = td_update(*args, visits=seen, reduce=lambda x: x)
-        np.testing.assert_array_equal(np.asarray(local), np.asarray(whole))
-        np.testing.assert_array_equal(np.asarray(n_local), np.asarray(n_whole))
-        assert not np.array_equal(np.asarray(local), np.asarray(q))  # it did learn
-
-
 def test_single_transition_is_paper_eq5() -> None:
     """One transition reproduces Q += alpha [r + gamma max Q(s') - Q]."""
     q = jnp.array([[0.5, 1.0], [2.0, 4.0]])
