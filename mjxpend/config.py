@@ -83,16 +83,6 @@ class TrainConfig:
     n_step: int = _help(
         "TD target over this many steps (1 = paper eq. 5; see docs/learning.md)", default=10
     )
-    share_steps: int = _help(
-        "every table learns from every env's transitions for this many transitions, then "
-        "each from its own envs (0 = off; docs/learning.md)",
-        default=0,
-    )
-    curriculum_steps: int = _help(
-        "training starts grow from upright to the full --init-angle-deg and "
-        "--init-rate-deg over this many transitions (0 = off; docs/learning.md)",
-        default=0,
-    )
     bins: tuple[int, ...] = _help(
         "bins per observation dimension x,v,c,w (docs/learning.md)", default=(8, 6, 16, 16)
     )
@@ -238,8 +228,6 @@ def _learner_checks(config: TrainConfig) -> list[tuple[bool, str]]:
             f"--average-chunks must be >= 0, got {config.average_chunks}",
         ),
         (config.fill_visits >= 0, f"--fill-visits must be >= 0, got {config.fill_visits}"),
-        (config.curriculum_steps >= 0, "--curriculum-steps must be >= 0"),
-        (config.share_steps >= 0, "--share-steps must be >= 0"),
     ]
     for name in ("eps_min", "alpha_min"):
         v = getattr(config, name)

@@ -18,7 +18,7 @@ from flax import struct
 from mjxpend import env as envlib
 from mjxpend.config import PAPER_EPISODE_STEPS, SOLVED_RETURN, SOLVED_WINDOW, TrainConfig
 from mjxpend.qlearning import discretize, select_action, td_update
-from mjxpend.targets import History, Targets, batch_targets
+from mjxpend.targets import History, batch_targets
 
 
 @struct.dataclass
@@ -279,15 +279,9 @@ def make_train(
     envs_per_table = n_envs // config.tables
     table_offset = (jnp.arange(n_envs) // envs_per_table) * config.n_states  # (B,)
 
-    def env_params(env_steps: jax.Array | None = None) -> envlib.EnvParams:
-        """The env params; with ``--curriculum-steps``, the starts at ``env_steps``."""
+    def env_params() -> envlib.EnvParams:
         # Host (numpy) params become trace-time constants: the multi-process path needs it.
-        p = jax.tree.map(jnp.asarray, params)
-        if not config.curriculum_steps or env_steps is None:
-            return p
-        # The start ranges grow from upright to the full ones over the curriculum.
-        grown = jnp.minimum(1.0, env_steps.astype(jnp.float32) / config.curriculum_steps)
-        return p.replace(init_angle=p.init_angle * grown, init_rate=p.init_rate * grown)
+        return jax.tree.map(jnp.asarray, params)
 
     def batch_cells(obs: jax.Array) -> jax.Array:
         """Row of each env's own table (B_local,) for observations (B_local, 4)."""
@@ -295,30 +289,10 @@ def make_train(
         offset = table_offset[: axis.n_local] if own_tables else axis.local(table_offset)
         return offset + cells(obs)
 
-    def with_copies(batch: Targets, sharing: jax.Array) -> Targets:
-        """The batch to learn: while ``sharing``, every transition into every table.
-
-        While sharing, each of this shard's tables learns every env's transitions in its
-        own copy of the cell; afterwards each table learns only from its own envs. The
-        tables therefore start identical and diverge after the split.
-        """
-        own = jax.tree.map(axis.gather_batch, batch) if shared_tables else batch
-        own = own.replace(keep=own.keep & ~sharing)
-        every = jax.tree.map(axis.gather_batch, batch)  # (B,) global env order
-        blocks = rows // config.n_states  # the tables this shard holds
-        base = config.n_states * jnp.arange(blocks)[:, None]  # (blocks, 1) their first rows
-        copies = Targets(
-            state=(every.state % config.n_states + base).reshape(-1),  # (blocks * B,)
-            action=jnp.tile(every.action, blocks),
-            target=jnp.tile(every.target, blocks),
-            keep=jnp.tile(every.keep & sharing, blocks),
-        )
-        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), own, copies)
-
     def init(key: jax.Array) -> TrainState:
         k_env, k_train = jax.random.split(key)
         env_state = jax.vmap(envlib.reset, in_axes=(0, None))(
-            axis.local(jax.random.split(k_env, n_envs)), env_params(jnp.zeros((), jnp.int32))
+            axis.local(jax.random.split(k_env, n_envs)), env_params()
         )
         return fresh_state(config, rows, env_state, k_train, axis.n_local)
 
@@ -330,14 +304,12 @@ def make_train(
         actions = jax.vmap(select_action, in_axes=(0, 0, None))(
             axis.local(jax.random.split(k_act, n_envs)), ts.q[s], eps
         )  # (B,)
-        nxt = env_step(ts.env_state, actions, env_params(ts.env_steps))
+        nxt = env_step(ts.env_state, actions, env_params())
         s_next = batch_cells(envlib.policy_final_obs(nxt))  # (B,) pre-reset next state
         history, batch = batch_targets(
             config, ts.q, ts.history, ts.iteration, s, actions, nxt, s_next, hyper.gamma
         )
-        if config.share_steps:  # before the split every table learns every transition
-            batch = with_copies(batch, ts.env_steps < config.share_steps)
-        elif shared_tables:  # every shard learns the whole batch into its copy of the tables
+        if shared_tables:  # every shard learns the whole batch into its copy of the tables
             batch = jax.tree.map(axis.gather_batch, batch)  # (B,) in global env order
         q, count = td_update(
             ts.q,
