@@ -127,18 +127,23 @@ def test_sharded_trainer_is_bit_identical_to_one_device(tables: int) -> None:
     assert out.stdout.strip().endswith("identical")
 
 
-def test_shards_follow_tables_and_cores() -> None:
-    """The automatic shard count divides --tables and --num-envs, at most 2 per core."""
+def test_shards_follow_envs_and_cores() -> None:
+    """The automatic shard count divides --num-envs, at most 2 per core; a shard holds its
+    own tables where the shards split them, else every table (the batch gathered)."""
     from mjxpend.config import ConfigError, TrainConfig, validate
     from mjxpend.cores import shards_for
+    from mjxpend.trainer import tables_per_shard
 
     assert shards_for(TrainConfig(num_envs=256, tables=4), cores=2) == 4
     assert shards_for(TrainConfig(num_envs=256, tables=4), cores=1) == 2
     assert shards_for(TrainConfig(num_envs=256, tables=8), cores=2) == 4
-    assert shards_for(TrainConfig(num_envs=256, tables=1), cores=16) == 1
+    assert shards_for(TrainConfig(num_envs=256, tables=1), cores=16) == 32
     assert shards_for(TrainConfig(num_envs=6, tables=6), cores=2) == 3
     assert shards_for(TrainConfig(num_envs=256, tables=4, devices=1), cores=2) == 1
-    for bad in (dict(devices=3), dict(devices=-1), dict(tables=2, devices=4)):
+    assert tables_per_shard(TrainConfig(tables=4), 4) and not tables_per_shard(
+        TrainConfig(tables=1), 4
+    )
+    for bad in (dict(devices=3), dict(devices=-1)):
         with pytest.raises(ConfigError, match="--devices"):
             validate(TrainConfig(num_envs=256, **bad))
 
