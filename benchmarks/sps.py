@@ -48,7 +48,7 @@ import mujoco.rollout
 import numpy as np
 import sps_report
 from mujoco import mjx
-from native_peer import PHYSICS, NativePeer, NativeTrainer, PeerConsts, torso_pitch_np
+from native_peer import NativePeer, NativeTrainer
 from sps_report import by_n
 
 from mjxpend import cores
@@ -56,6 +56,7 @@ from mjxpend import env as envlib
 from mjxpend.choices import ROBOTS
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig, EnvParams
+from mjxpend.native import PHYSICS, NativeConsts, torso_pitch_np
 from mjxpend.programs import make_programs
 from mjxpend.robot import load_model
 
@@ -351,7 +352,7 @@ def paired_ratios(times: dict[str, list[float]]) -> dict[str, Any]:
 
 def bench_rollout(
     mj_model: mujoco.MjModel,
-    consts: PeerConsts,
+    consts: NativeConsts,
     n: int,
     steps: int,
     threads: int,
@@ -579,7 +580,7 @@ class Run:
     env_config: EnvConfig
     mj_model: mujoco.MjModel
     params: EnvParams
-    consts: PeerConsts
+    consts: NativeConsts
     t0: float
 
     def log(self, msg: str) -> None:
@@ -614,7 +615,7 @@ def start_run(args: argparse.Namespace) -> Run:
         env_config=env_config,
         mj_model=mj_model,
         params=envlib.make_params(env_config, mj_model),
-        consts=PeerConsts.from_model(mj_model, env_config),
+        consts=NativeConsts.from_model(mj_model, env_config),
         t0=t0,
     )
 

@@ -4,10 +4,11 @@
    nominal LQR play the same ``--episodes`` 60 s starts; the trajectory of the body
    (x, its command b, the feet's slide) and the pole (c, w) of one start the Q-table
    loses and the LQR holds is drawn to ``OUT/friction_ROBOT.png``.
-2. Native MuJoCo, the same controllers ported to numpy (``benchmarks/native_peer.py``),
-   at friction x ``--native`` values, with the solver MJX runs (Newton, 1 iteration, 1
-   line search) and with a converged one (100 iterations, 50 line searches, tolerance
-   1e-10): success over ``--native-seconds`` and the feet's largest slide.
+2. Native MuJoCo (``mjxpend.native``: the env and controller of ``eval.py --backend
+   native``, the policies in their exported numpy form, ``mjxpend.export``) at friction x
+   ``--native`` values, with the solver MJX runs (Newton, 1 iteration, 1 line search) and
+   the converged one (``mjxpend.native.CONVERGED``), from MJX starts of their own key:
+   success (``evaluate.survived``) over ``--native-seconds`` and the feet's largest slide.
 
 Writes ``OUT/friction_ROBOT.json``.
 
@@ -19,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -37,21 +37,15 @@ import matplotlib.pyplot as plt
 import mujoco
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from benchmarks.native_peer import (
-    PeerConsts,
-    command_np,
-    discretize_np,
-    observe_np,
-    torso_pitch_np,
-)
-from mjxpend import checkpoint, evaluate, perturb, randomize
+from mjxpend import checkpoint, evaluate, export, nativeeval, perturb, randomize
 from mjxpend import env as envlib
+from mjxpend.choices import ROBOTS
 from mjxpend.lqr import lqr_gain
-from mjxpend.policy import RunArrays, mixed_policy, policy_params, run_policy
-from mjxpend.robot import LEGS, ROBOTS, load_model, read_geometry
+from mjxpend.native import CONVERGED, NativeConsts, NativeEnvs, native_model
+from mjxpend.policy import Policy, RunArrays, lqr_policy, mixed_policy, policy_params, run_policy
+from mjxpend.robot import LEGS, load_model, read_geometry
 
-CONVERGED = {"iterations": 100, "ls_iterations": 50, "tolerance": 1e-10}
+NATIVE_SEED_OFFSET = 20_011  # the native starts' key, apart from the MJX study's
 
 
 def foot_ids(model: mujoco.MjModel) -> list[int]:
@@ -99,87 +93,71 @@ def mjx_episodes(
     return out
 
 
-def native_episode(
+def native_episodes(
     model: mujoco.MjModel,
-    k: PeerConsts,
-    act: Any,
-    rng: np.random.Generator,
+    k: NativeConsts,
+    act: export.NumpyPolicy,
+    starts: tuple[np.ndarray, np.ndarray],
     steps: int,
-) -> tuple[int, float]:
-    """(steps survived, largest feet slide [m]) of one native closed-loop episode."""
-    d = mujoco.MjData(model)
-    feet = foot_ids(model)
-    d.qpos[:] = k.init_qpos
-    d.qvel[:] = k.init_qvel
-    pitch = torso_pitch_np(k.init_qpos[k.root_qpos + 3 : k.root_qpos + 7])
-    d.qpos[k.pole_qpos] = rng.uniform(-k.init_angle, k.init_angle) - pitch
-    d.qvel[k.pole_dof] = rng.uniform(-k.init_rate, k.init_rate)
-    d.ctrl[:] = 0.0
-    d.ctrl[k.leg_ctrl] = k.q_stand
-    mujoco.mj_forward(model, d)
-    feet0 = float(np.mean(d.geom_xpos[feet, 0]))
-    q_cmd, b_cmd = k.q_stand.copy(), 0.0
-    obs = observe_np(d.qpos, d.qvel, k)
-    slide = 0.0
-    for t in range(steps):
-        q_new, b_new = command_np(q_cmd, b_cmd, act(obs), k)
-        d.ctrl[k.leg_ctrl] = q_new
-        mujoco.mj_step(model, d)
-        q_cmd, b_cmd = q_new, b_new
-        obs = observe_np(d.qpos, d.qvel, k)
-        slide = max(slide, abs(float(np.mean(d.geom_xpos[feet, 0])) - feet0))
-        if not np.all(np.isfinite(obs)) or abs(obs[2]) >= k.angle_limit or abs(obs[0]) >= k.x_limit:
-            return t + 1, slide
-    return steps, slide
+) -> tuple[np.ndarray, np.ndarray]:
+    """(steps survived (E,), largest feet slide (E,) [m]) of native closed-loop episodes."""
+    qpos, qvel = starts  # (E, nq), (E, nv)
+    n = len(qpos)
+    envs = NativeEnvs(model, k, n, np.random.default_rng(0), physics="data", threads=2)
+    envs.reset(np.arange(n), (qpos, qvel))
+    datas, feet = envs.physics.datas, foot_ids(model)
+
+    def feet_x() -> np.ndarray:
+        return np.array([np.mean(d.geom_xpos[feet, 0]) for d in datas])  # (E,) [m]
+
+    for d in datas:  # positions of the start, before any step
+        mujoco.mj_forward(model, d)
+    feet0, slide = feet_x(), np.zeros(n)
+    alive, length, terminated = np.ones(n, bool), np.zeros(n, np.int64), np.zeros(n, bool)
+    for _ in range(steps):
+        tr = envs.advance(np.asarray(act(envs.obs)))
+        slide = np.where(alive, np.maximum(slide, np.abs(feet_x() - feet0)), slide)
+        length += alive
+        terminated |= alive & tr.terminated
+        alive &= ~tr.terminated
+        if not alive.any():
+            break
+    return length - terminated, slide
 
 
 def native_study(
-    cfg: Any, q: np.ndarray, frictions: list[float], episodes: int, seconds: float, seed: int
+    cfg: Any, policy: Policy, frictions: list[float], episodes: int, seconds: float, seed: int
 ) -> list[dict[str, Any]]:
-    """Success and slide of both controllers natively, default and converged solver."""
-    bins, ranges = tuple(cfg.bins), np.asarray(cfg.obs_range, np.float64)
-    tables = np.asarray(q, np.float64).reshape(-1, math.prod(bins), 2)  # (K, S, 2)
-    model0 = load_model(cfg.robot)
-    geom = read_geometry(model0)
-    control_dt = float(model0.opt.timestep) * cfg.env.substeps
-    gain = np.asarray(lqr_gain(geom.pole_length, control_dt), np.float64)
-
-    def q_act(obs: np.ndarray) -> int:
-        rows = tables[:, discretize_np(obs, bins, ranges)]  # (K, 2)
-        ones = int(np.sum(np.argmax(rows, axis=-1)))
-        if 2 * ones == rows.shape[0]:
-            return int(np.sum(rows[:, 1] - rows[:, 0]) > 0)
-        return int(2 * ones > rows.shape[0])
-
-    def lqr_act(obs: np.ndarray) -> int:
-        return int(-(gain @ obs) > 0)
-
+    """Success and slide of both controllers natively, MJX's and the converged solver."""
+    params = envlib.make_params(cfg.env)
+    control_dt = float(params.control_dt)
+    gain = lqr_gain(read_geometry(load_model(cfg.robot)).pole_length, control_dt)
+    acts = {
+        name: export.pack(p, cfg, control_dt).act()
+        for name, p in (("qlearning", policy), ("lqr", lqr_policy(gain)))
+    }
+    starts = nativeeval.mjx_starts(params, jax.random.key(seed + NATIVE_SEED_OFFSET), episodes)
+    # Settled on the nominal model, as every MJX episode starts from the nominal pose.
+    k = NativeConsts.from_model(load_model(cfg.robot), cfg.env)
+    steps = round(seconds / k.control_dt)
     out = []
     for friction in frictions:
-        for solver in ("mjx_default", "converged"):
-            model = load_model(cfg.robot)
+        for solver in ("mjx", "converged"):
+            model = native_model(cfg.robot, solver)
             model.geom_friction[:, 0] *= friction
-            if solver == "converged":
-                for name, value in CONVERGED.items():
-                    setattr(model.opt, name, value)
-            # Settle on the nominal model (as every MJX episode starts from the nominal pose).
-            k = PeerConsts.from_model(load_model(cfg.robot), cfg.env)
-            steps = round(seconds / k.control_dt)
-            for name, act in (("qlearning", q_act), ("lqr", lqr_act)):
-                rng = np.random.default_rng(seed)
+            for name, act in acts.items():
                 t0 = time.perf_counter()
-                res = [native_episode(model, k, act, rng, steps) for _ in range(episodes)]
-                lengths = np.array([r[0] for r in res])
+                survived, slide = native_episodes(model, k, act, starts, steps)
                 rec = {
                     "friction": friction,
                     "solver": solver,
                     "controller": name,
                     "episodes": episodes,
                     "seconds": seconds,
-                    "success_rate": float(np.mean(lengths >= steps)),
-                    "median_survival_s": float(np.median(lengths) * k.control_dt),
-                    "max_feet_slide_mm": float(1e3 * max(r[1] for r in res)),
-                    "median_feet_slide_mm": float(1e3 * np.median([r[1] for r in res])),
+                    "success_rate": float(evaluate.success_rate(survived, steps)),
+                    "median_survival_s": float(np.median(survived) * k.control_dt),
+                    "max_feet_slide_mm": float(1e3 * np.max(slide)),
+                    "median_feet_slide_mm": float(1e3 * np.median(slide)),
                     "wall_s": time.perf_counter() - t0,
                 }
                 out.append(rec)
@@ -234,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("docs/robustness"))
     ns = p.parse_args(argv)
     config, flat, _, _ = checkpoint.load(ns.nominal, None)
-    q = run_policy(config, RunArrays.of(flat), "selected").params
+    policy = run_policy(config, RunArrays.of(flat), "selected")
+    q = policy.params
     steps = round(ns.seconds / (0.005 * config.env.substeps))
     cfg = dataclasses.replace(config, env=dataclasses.replace(config.env, max_steps=steps))
     dt = 0.005 * cfg.env.substeps
@@ -284,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(summary["mjx"]), flush=True)
     frictions = [float(v) for v in ns.native.split(",") if v]
     summary["native"] = native_study(
-        cfg, q, frictions, ns.native_episodes, ns.native_seconds, ns.seed
+        cfg, policy, frictions, ns.native_episodes, ns.native_seconds, ns.seed
     )
     summary["native_solver_converged"] = CONVERGED
     checkpoint.write_json_atomic(ns.out / f"friction_{cfg.robot}.json", summary)

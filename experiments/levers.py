@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-# The study borrows the benchmarks' helpers (timing, tables, the native ports) as the
-# package ``benchmarks``: a path entry of the benchmarks folder would shadow
+# The study borrows the benchmarks' helpers (timing, tables) as the package
+# ``benchmarks``: a path entry of the benchmarks folder would shadow
 # ``experiments/common.py`` with its own ``common``. A script's path entry is its own
 # folder, so the repository root goes first (and this checkout's ``mjxpend`` with it).
 REPO = Path(__file__).resolve().parent.parent
@@ -40,9 +40,9 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
-from benchmarks.native_peer import PeerConsts, body_targets_np, observe_np  # noqa: E402
 from mjxpend.choices import ROBOTS  # noqa: E402
 from mjxpend.env import EnvConfig  # noqa: E402
+from mjxpend.native import NativeConsts, body_targets_np, observe_np  # noqa: E402
 from mjxpend.robot import load_model  # noqa: E402
 
 REF_ITERATIONS = 100
@@ -90,7 +90,7 @@ def body_shift(t: np.ndarray, amp_m: float, freq_hz: float) -> np.ndarray:
 
 
 def control_sequence(
-    consts: PeerConsts, dt: float, n_steps: int, amp_m: float, freq_hz: float
+    consts: NativeConsts, dt: float, n_steps: int, amp_m: float, freq_hz: float
 ) -> np.ndarray:
     """Leg joint targets (n_steps, 12) at the end time of each physics step."""
     t = dt * np.arange(1, n_steps + 1)
@@ -99,7 +99,7 @@ def control_sequence(
 
 def native_obs(
     robot: str,
-    consts: PeerConsts,
+    consts: NativeConsts,
     settings: dict[str, Any],
     seconds: float,
     control_dt: float,
@@ -142,7 +142,7 @@ def trajectory_error(obs: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
 def measure(
     robot: str,
     settings: dict[str, Any],
-    consts: PeerConsts,
+    consts: NativeConsts,
     n_envs: int,
     seconds: float,
     repeats: int,
@@ -293,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     common.set_persistent_cache(None)
     env_config = EnvConfig(robot=args.robot)
     mj_model = load_model(args.robot)
-    consts = PeerConsts.from_model(mj_model, env_config)
+    consts = NativeConsts.from_model(mj_model, env_config)
     base = baseline_settings(mj_model, env_config)
     control_dt = base["timestep"] * base["substeps"]
     amp_m = args.amp_mm * 1e-3

@@ -1,4 +1,4 @@
-"""mjxpend: tabular Q-learning balances a pole on a quadruped, vectorised with MJX.
+"""mjxpend: tabular Q-learning (or PPO) balances a pole on a quadruped, vectorised with MJX.
 
 Importing the package sets the XLA flags (``_xla``) and nothing else: the exports
 below load on first use, so an entry point can still choose mujoco's GL backend
@@ -16,6 +16,7 @@ _EXPORTS: dict[str, str] = {
     "ROBOTS": "mjxpend.choices",
     "EnvConfig": "mjxpend.task",
     "EnvParams": "mjxpend.env",
+    "PPOConfig": "mjxpend.ppoconfig",
     "Policy": "mjxpend.policy",
     "RunArrays": "mjxpend.policy",
     "State": "mjxpend.env",

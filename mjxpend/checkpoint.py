@@ -1,8 +1,9 @@
 """Orbax checkpoints of the full ``TrainState`` plus the config as validated JSON.
 
 Arrays go through orbax (no pickle); the config is JSON checked field by field against
-``TrainConfig`` on load. Orbax writes each step to a temporary directory and renames it
-when complete, so a crash mid-save leaves the previous checkpoints intact.
+its learner's class (``TrainConfig``, or ``PPOConfig`` for a network run) on load. Orbax
+writes each step to a temporary directory and renames it when complete, so a crash
+mid-save leaves the previous checkpoints intact.
 """
 
 from __future__ import annotations
@@ -22,8 +23,10 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from mjxpend import network
 from mjxpend.cli import one_line
-from mjxpend.config import ConfigError, TrainConfig
+from mjxpend.config import ConfigError
+from mjxpend.ppoconfig import PPOConfig, RunConfig, is_network
 from mjxpend.stored import config_from_dict, config_to_dict
 
 SUBDIR = "checkpoints"
@@ -92,7 +95,7 @@ def manager(ckpt_dir: str | Path, keep: int = KEEP_CHECKPOINTS) -> ocp.Checkpoin
     return ocp.CheckpointManager(Path(ckpt_dir).resolve() / SUBDIR, options=options)
 
 
-def save(mngr: ocp.CheckpointManager, step: int, state: Any, config: TrainConfig) -> None:
+def save(mngr: ocp.CheckpointManager, step: int, state: Any, config: RunConfig) -> None:
     """Save ``state`` and ``config`` as checkpoint ``step`` and wait until it is final.
 
     Any failure (disk full, read-only, quota) becomes ``WriteError`` naming the step's
@@ -112,7 +115,7 @@ def save(mngr: ocp.CheckpointManager, step: int, state: Any, config: TrainConfig
         raise WriteError(code, f"cannot write checkpoint {path}: {one_line(reason)}") from None
 
 
-def _restore_one(mngr: ocp.CheckpointManager, step: int) -> tuple[TrainConfig, dict]:
+def _restore_one(mngr: ocp.CheckpointManager, step: int) -> tuple[RunConfig, dict]:
     try:
         cfg = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
         config_json = cfg["config"]
@@ -231,7 +234,7 @@ def dir_lock(ckpt_dir: str | Path) -> Iterator[Path]:
 
 def load(
     ckpt_dir: str | Path, step: int | None = None, fallback: bool = False
-) -> tuple[TrainConfig, dict[str, np.ndarray], int, list[str]]:
+) -> tuple[RunConfig, dict[str, np.ndarray], int, list[str]]:
     """Restore (config, flat arrays, step, warnings) from the newest good checkpoint.
 
     With ``step`` that exact step is loaded. With ``fallback`` a damaged newest
@@ -299,8 +302,12 @@ def prepare_dir(ckpt_dir: str) -> Path:
     return path
 
 
-def check_arrays(config: TrainConfig, flat: dict[str, np.ndarray], step: int) -> None:
-    """The Q-table and visit counts must match the config that claims to have made them."""
+def check_arrays(config: RunConfig, flat: dict[str, np.ndarray], step: int) -> None:
+    """The Q-table and visit counts (a network's actors) must match the config that claims
+    to have made them."""
+    if is_network(config):
+        check_network_arrays(config, flat, step)
+        return
     expected = (config.table_rows, 2)
     # best_q and avg_q are absent from checkpoints written before selection or averaging.
     optional = tuple(n for n in ("best_q", "avg_q") if n in flat)
@@ -314,3 +321,21 @@ def check_arrays(config: TrainConfig, flat: dict[str, np.ndarray], step: int) ->
             )
     if not all(np.all(np.isfinite(flat[n])) for n in ("q", *optional)):
         raise CheckpointError(f"checkpoint step {step} holds non-finite Q values")
+
+
+def check_network_arrays(config: PPOConfig, flat: dict[str, np.ndarray], step: int) -> None:
+    """The actors a network run plays must have the shapes of its ``--hidden`` and be finite."""
+    shapes = network.actor_shapes(config.hidden)
+    for field in ("actor", "best_actor"):
+        for path, like in jax.tree_util.tree_flatten_with_path(shapes)[0]:
+            name = f"{field}_{_name(path)}"  # as flatten_state names the state's leaf
+            if name not in flat:
+                raise CheckpointError(f"checkpoint step {step} lacks array {name!r}")
+            if flat[name].shape != like.shape:
+                raise CheckpointError(
+                    f"checkpoint step {step} was written by an incompatible config: {name!r} "
+                    f"has shape {list(flat[name].shape)}, config --hidden gives "
+                    f"{list(like.shape)}"
+                )
+            if not np.all(np.isfinite(flat[name])):
+                raise CheckpointError(f"checkpoint step {step} holds non-finite network weights")

@@ -11,6 +11,9 @@ from __future__ import annotations
 CONTROLLERS: tuple[str, ...] = ("qlearning", "lqr")
 TABLES: tuple[str, ...] = ("selected", "average", "last")
 ROBOTS: tuple[str, ...] = ("model1", "model2")  # each has mjxpend/assets/ROBOT.xml
+# Where eval.py plays it, and the native backend's solver settings (mjxpend.native).
+BACKENDS: tuple[str, ...] = ("mjx", "native")
+SOLVERS: tuple[str, ...] = ("converged", "mjx")
 
 
 class UnknownRobotError(ValueError):

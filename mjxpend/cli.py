@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import sys
 import typing
+from collections.abc import Callable
 from typing import Any, NoReturn
 
 from mjxpend.config import PRESETS, ConfigError, TrainConfig, preset_config
@@ -42,7 +43,9 @@ def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def _parse_tuple(item: type, name: str):
+def _parse_tuple(item: type, name: str) -> Callable[[str], tuple]:
+    """The argparse type of a tuple field: comma-separated ``item`` values."""
+
     def parse(text: str) -> tuple:
         try:
             return tuple(item(v) for v in text.split(",") if v.strip())
@@ -82,7 +85,9 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, skip: frozenset[str]
         elif typing.get_origin(hint) is tuple:
             kw["type"] = _parse_tuple(typing.get_args(hint)[0], field.name)
             # As many names as the default has values: LO,HI for a range, A,B,C,D for (x,v,c,w).
-            kw["metavar"] = "LO,HI" if len(default) == 2 else ",".join("ABCDEFGH"[: len(default)])
+            kw["metavar"] = field.metadata.get("metavar") or (
+                "LO,HI" if len(default) == 2 else ",".join("ABCDEFGH"[: len(default)])
+            )
         elif typing.get_origin(hint) in (typing.Union, __import__("types").UnionType):
             kw["type"] = _optional_float
         else:
@@ -90,27 +95,40 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, skip: frozenset[str]
         parser.add_argument(flag(field.name), **kw)
 
 
-def build_parser(prog: str, description: str, skip: frozenset[str] = frozenset()) -> Parser:
-    """Parser with one flag per ``TrainConfig`` (and nested ``EnvConfig``) field."""
+PRESET_HELP = (
+    "base settings the other flags override: default (a controller that balances; "
+    "docs/learning.md) or paper (Table 2's eps/alpha minimums, one-step eq. 5, "
+    "500-step episodes, one table, stop when solved) or randomized (--randomize with the "
+    "best model-error recipe; docs/robustness.md) (default: default)"
+)
+
+
+def build_parser(
+    prog: str,
+    description: str,
+    skip: frozenset[str] = frozenset(),
+    cls: type = TrainConfig,
+    presets: tuple[str, ...] = PRESETS,
+    preset_help: str = PRESET_HELP,
+) -> Parser:
+    """Parser with one flag per field of ``cls`` (``TrainConfig``, or ``ppoconfig.PPOConfig``)
+    and of its nested ``EnvConfig``."""
     parser = Parser(prog=prog, description=description)
-    parser.add_argument(
-        "--preset",
-        choices=PRESETS,
-        default=argparse.SUPPRESS,
-        help="base settings the other flags override: default (a controller that balances; "
-        "docs/learning.md) or paper (Table 2's eps/alpha minimums, one-step eq. 5, "
-        "500-step episodes, one table, stop when solved) or randomized (--randomize with the "
-        "best model-error recipe; docs/robustness.md) (default: default)",
-    )
-    _add_fields(parser, TrainConfig, skip)
+    parser.add_argument("--preset", choices=presets, default=argparse.SUPPRESS, help=preset_help)
+    _add_fields(parser, cls, skip)
     return parser
 
 
-def config_from_args(ns: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
-    """Overlay parsed flags on ``base`` (the ``--preset``'s config); bad values -> ConfigError."""
+def config_from_args(
+    ns: argparse.Namespace,
+    base: Any | None = None,
+    presets: Callable[[str], Any] = preset_config,
+) -> Any:
+    """Overlay parsed flags on ``base`` (the ``--preset``'s config, by ``presets``); bad
+    values -> ConfigError."""
     given = dict(vars(ns))
     name = given.pop("preset", "default")
-    base = preset_config(name) if base is None else base
+    base = presets(name) if base is None else base
     env_names = {f.name for f in dataclasses.fields(type(base.env))}
     env_kw = {k: v for k, v in given.items() if k in env_names}
     top_kw = {k: v for k, v in given.items() if k not in env_names and hasattr(base, k)}

@@ -21,8 +21,9 @@ import jax
 import numpy as np
 from jax.sharding import Mesh
 
-from mjxpend.config import ConfigError, TrainConfig
+from mjxpend.config import ConfigError
 from mjxpend.distributed import AXIS, DEVICES_PER_SHARD
+from mjxpend.ppoconfig import RunConfig
 
 # Shards per core the automatic choice may use (measured, see shards_for).
 SHARDS_PER_CORE = 2
@@ -36,25 +37,23 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def shards_for(config: TrainConfig, cores: int) -> int:
+def shards_for(config: RunConfig, cores: int) -> int:
     """Shards ``config`` asks for: ``--devices``, or with 0 the most up to 2 per core.
 
-    A shard holds whole tables and a whole share of the envs, so the automatic choice is
-    a divisor of ``--tables`` (and of ``--num-envs``). More shards than cores pay: on
-    2 cores, 256 envs of model2 trained at 44.6k transitions/s on one device, 59.6k on 2
-    shards of 128 and 81.6k on 4 of 64 (``benchmarks/README.md``, "Every core").
+    A shard steps a whole share of the envs, so the automatic choice divides
+    ``--num-envs``; where it also divides ``--tables`` each shard holds its own tables,
+    else every shard holds them all and learns the gathered batch (a network likewise
+    sits on every shard). More shards than cores pay: on 2 cores, 256 envs of model2
+    trained at 44.6k transitions/s on one device, 59.6k on 2 shards of 128 and 81.6k on
+    4 of 64 (``benchmarks/README.md``, "Every core").
     """
     if config.devices:
         return config.devices
-    fits = [
-        d
-        for d in range(1, SHARDS_PER_CORE * cores + 1)
-        if config.tables % d == 0 and config.num_envs % d == 0
-    ]
+    fits = [d for d in range(1, SHARDS_PER_CORE * cores + 1) if config.num_envs % d == 0]
     return max(fits)
 
 
-def request_host_devices(config: TrainConfig) -> bool:
+def request_host_devices(config: RunConfig) -> bool:
     """Ask JAX for the host devices ``config``'s shards need; False once JAX has started.
 
     Must run before the first JAX computation of the process (``train.py`` calls it
@@ -71,7 +70,7 @@ def request_host_devices(config: TrainConfig) -> bool:
     return True
 
 
-def training_mesh(config: TrainConfig) -> Mesh | None:
+def training_mesh(config: RunConfig) -> Mesh | None:
     """The 1-D mesh the run shards over, or None for one device (GPU, or one shard).
 
     An explicit ``--devices`` the process cannot provide is a ``ConfigError``; the

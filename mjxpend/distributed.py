@@ -5,9 +5,11 @@ The trainer's per-shard functions (``make_train(..., axis_name="envs")``) run un
 slice of the environments and the completed episodes are ``all_gather``-ed once per
 chunk. When the shards split the ``--tables`` evenly (``trainer.tables_per_shard``)
 each shard holds only the tables its own envs learn into and no TD sum crosses
-devices; otherwise every shard holds every table and the per-cell TD sums and counts
-are ``psum``-ed. Either way the update is the one an unsharded batch of the same
-global size makes, bit for bit on one host (``tests/test_distributed.py``).
+devices; otherwise every shard holds every table and each step's transitions are
+``all_gather``-ed, so every shard makes the whole batch's update. Either way the update
+is the one an unsharded batch of the same global size makes, bit for bit on one host
+(``tests/test_distributed.py``). The network's gradients are ``psum``-ed
+(``mjxpend.ppo``).
 
 Several processes (one CPU device each) join with ``jax.distributed`` over gloo::
 
@@ -45,7 +47,6 @@ from mjxpend.trainer import (
     StepLog,
     TrainState,
     hyper_from_config,
-    make_train,
     tables_per_shard,
 )
 
@@ -84,19 +85,27 @@ class Sharded(NamedTuple):
     spec: TrainState  # its partition specs
 
 
-def make_sharded(config: TrainConfig, mesh: Mesh) -> Sharded:
-    """The init and chunk of ``config``'s trainer, jitted over ``mesh``."""
+def make_sharded(config: Any, mesh: Mesh, learner: Any = None) -> Sharded:
+    """The init and chunk of ``config``'s trainer, jitted over ``mesh``.
+
+    ``learner`` (``learners.Learner``) gives the trainer, its hyperparameters and the
+    state's and log's specs; by default the one ``config`` belongs to.
+    """
+    if learner is None:
+        from mjxpend.learners import learner_of  # it imports this module
+
+        learner = learner_of(config)
     shards = mesh.devices.size
     # Host (numpy) constants: a closed-over device array would be committed to one
     # process's device, which multi-process jit refuses.
     here = jax.local_devices()[0]
     with jax.default_device(here):
         params = jax.tree.map(np.asarray, make_params(config.env, device=here))
-    trainer = make_train(config, params=params, axis_name=AXIS, num_shards=shards)
+    trainer = learner.make_train(config, params=params, axis_name=AXIS, num_shards=shards)
     # Axis primitives need the mesh, so take the state's structure from an unsharded twin.
-    twin = make_train(config, params=trainer.params)
+    twin = learner.make_train(config, params=trainer.params)
     template = jax.eval_shape(twin.init, jax.random.key(0))
-    ts_spec = specs(template, config, shards)
+    ts_spec = learner.specs(template, config, shards)
 
     def init(seed: jax.Array) -> TrainState:
         return trainer.init(jax.random.key(seed))
@@ -109,8 +118,8 @@ def make_sharded(config: TrainConfig, mesh: Mesh) -> Sharded:
         jax.shard_map(
             trainer.chunk,
             mesh=mesh,
-            in_specs=(ts_spec, jax.tree.map(lambda _: P(), hyper_from_config(config))),
-            out_specs=(ts_spec, log_specs()),
+            in_specs=(ts_spec, jax.tree.map(lambda _: P(), learner.hyper(config))),
+            out_specs=(ts_spec, learner.log_specs()),
             check_vma=False,
         ),
         donate_argnums=0,

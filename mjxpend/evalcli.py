@@ -1,10 +1,12 @@
 """``eval.py``: evaluate a trained Q-table (or the LQR baseline) on fresh episodes.
 
-Stages: load the checkpoint, roll out the greedy policy, print a table and write
-``eval.json``, draw the figures, and optionally render a video (``--video``) and run
-the robustness study (``--perturb``); the work is ``evalrun``'s. This module parses
-and checks the flags before JAX loads, so ``--help`` and a usage error answer at once.
-User errors print one ``error: ...`` line and exit 2.
+Stages: load the checkpoint (or an exported policy, ``--policy``), roll out the greedy
+policy on MJX or natively (``--backend native``), print a table and write ``eval.json``,
+draw the figures, and optionally render a video (``--video``) and run the robustness
+study (``--perturb``); or write the policy as plain data (``--export``) and stop. The
+work is ``evalrun``'s. This module parses and checks the flags before JAX loads, so
+``--help`` and a usage error answer at once. User errors print one ``error: ...`` line
+and exit 2.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mjxpend.choices import CONTROLLERS, ROBOTS, TABLES
+from mjxpend.choices import BACKENDS, CONTROLLERS, ROBOTS, SOLVERS, TABLES
 from mjxpend.cli import Parser, fail
 from mjxpend.config import PAPER_EPISODE_STEPS, ConfigError
 
@@ -25,7 +27,8 @@ def build_parser() -> Parser:
     """Command line of ``eval.py``."""
     p = Parser(
         prog="eval.py",
-        description="Evaluate a trained Q-table (or the LQR baseline) on fresh episodes.",
+        description="Evaluate a trained Q-table or network (or the LQR baseline) on fresh "
+        "episodes.",
     )
     p.add_argument("dir", nargs="?", type=Path, help="training directory (its --ckpt-dir)")
     p.add_argument("--step", type=int, help="checkpoint step to load (default: the latest)")
@@ -51,7 +54,8 @@ def build_parser() -> Parser:
         "--controller",
         choices=CONTROLLERS,
         default="qlearning",
-        help="greedy Q-table of DIR, or the LQR baseline (default: qlearning)",
+        help="the greedy policy of DIR (its Q-table, or its network for a train.py --algo ppo "
+        "run, picked from the checkpoint), or the LQR baseline (default: qlearning)",
     )
     p.add_argument(
         "--table",
@@ -91,7 +95,40 @@ def build_parser() -> Parser:
         default=32,
         help="episodes per perturbation value (default: 32)",
     )
+    add_backend_flags(p)
     return p
+
+
+def add_backend_flags(p: Parser) -> None:
+    """Where the policy is played (``--backend``, ``--solver``), or written (``--export``)."""
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="mjx",
+        help="physics of the evaluation: MJX, or native MuJoCo (the mujoco package) with "
+        "the same controller and starts (default: mjx)",
+    )
+    p.add_argument(
+        "--solver",
+        choices=SOLVERS,
+        help="--backend native: the MJCF's Newton solver converged (100 iterations, 50 line "
+        "searches, tolerance 1e-10) or as MJX runs it (1 iteration, 1 line search) "
+        "(default: converged)",
+    )
+    p.add_argument(
+        "--export",
+        type=Path,
+        metavar="FILE",
+        help="write the policy played (the run's, or the LQR's) to FILE as plain data "
+        "(.npz with a JSON header; README) and evaluate nothing",
+    )
+    p.add_argument(
+        "--policy",
+        type=Path,
+        metavar="FILE",
+        help="play an exported policy FILE (on DIR's task when DIR is given, which must be "
+        "the file's robot and layout)",
+    )
 
 
 def check_args(ns: Any, parser: Parser) -> None:
@@ -106,14 +143,50 @@ def check_args(ns: Any, parser: Parser) -> None:
         parser.error(f"--perturb-episodes must be positive, got {ns.perturb_episodes}")
     if ns.seconds is not None and not 0 < ns.seconds <= MAX_EVAL_SECONDS:
         parser.error(f"--seconds must be in (0, {MAX_EVAL_SECONDS:.0f}], got {ns.seconds}")
-    if ns.controller == "qlearning" and ns.dir is None:
-        parser.error("DIR is required (or pass --controller lqr --robot NAME)")
+    if ns.controller == "qlearning" and ns.dir is None and ns.policy is None:
+        parser.error("DIR is required (or pass --controller lqr --robot NAME, or --policy FILE)")
     read = {"--fill-visits": ns.fill_visits, "--mirror": ns.mirror, "--step": ns.step}
     given = [flag for flag, value in read.items() if value is not None]
     if ns.dir is None and given:
         parser.error(f"{given[0]} reads the table of a training DIR; none was given")
-    if ns.controller == "lqr" and ns.dir is None and ns.robot is None:
+    if ns.controller == "lqr" and ns.dir is None and ns.robot is None and ns.policy is None:
         parser.error("--controller lqr needs --robot NAME or a training DIR")
+    check_backend(ns, parser)
+
+
+def check_backend(ns: Any, parser: Parser) -> None:
+    """``--backend``, ``--solver``, ``--export`` and ``--policy`` (nothing loaded yet)."""
+    if ns.solver is not None and ns.backend != "native":
+        parser.error(
+            f"--solver {ns.solver} sets the native backend's physics; add --backend native"
+        )
+    if ns.backend == "native":
+        ns.solver = ns.solver or "converged"
+        if ns.perturb:
+            parser.error("--backend native does not model --perturb (the study runs on MJX)")
+    if ns.policy is not None:
+        # The file is the policy: flags that choose or read another one have no meaning.
+        chosen = {
+            "--export": ns.export is not None,
+            "--controller": ns.controller != "qlearning",
+            "--table": ns.table != "selected",
+            "--fill-visits": ns.fill_visits is not None,
+            "--mirror": ns.mirror is not None,
+            "--step": ns.step is not None,
+        }
+        given = [flag for flag, on in chosen.items() if on]
+        if given:
+            parser.error(f"--policy FILE plays the file's policy; it takes no {given[0]}")
+    if ns.export is not None:
+        evaluating = {
+            "--backend": ns.backend != "mjx",
+            "--video": ns.video,
+            "--perturb": ns.perturb,
+            "--json": ns.json is not None,
+        }
+        given = [flag for flag, on in evaluating.items() if on]
+        if given:
+            parser.error(f"--export FILE writes the policy and evaluates nothing; drop {given[0]}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,6 +200,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         target = evalrun.resolve(ns)
+        if ns.export is not None:
+            evalrun.export_policy(target, ns.export)
+            return 0
         evalrun.evaluate(target, ns)
     except (CheckpointError, ConfigError) as err:
         fail(str(err))

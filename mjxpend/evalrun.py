@@ -1,8 +1,10 @@
 """``eval.py``'s work once its flags are checked: load, roll out, report.
 
 ``evalcli`` parses and checks the flags without JAX; this module loads the checkpoint
-(``resolve``), plays the policy through ``evaluate.rollout_jit`` and writes
-``eval.json``, the figures, the video and the robustness study (``evaluate``).
+or an exported policy file (``resolve``), plays the policy through
+``evaluate.rollout_jit`` or natively (``--backend native``, ``nativeeval``) and writes
+``eval.json``, the figures, the video and the robustness study (``evaluate``), or
+writes the policy as plain data (``export_policy``, ``mjxpend.export``).
 """
 
 from __future__ import annotations
@@ -17,52 +19,31 @@ import jax
 import numpy as np
 
 import mjxpend._gl  # noqa: F401  (MUJOCO_GL before the imports below load mujoco)
-from mjxpend import checkpoint, metrics, plots, study, video
+from mjxpend import checkpoint, export, nativeeval
 from mjxpend import env as envlib
 from mjxpend.config import (
     PAPER_EPISODE_STEPS,
-    SOLVED_RETURN,
-    SOLVED_WINDOW,
     ConfigError,
     TrainConfig,
     validate,
     validate_env,
 )
-from mjxpend.evaluate import Rollout, horizon_steps, rollout_jit, summarize, typical_and_worst
+from mjxpend.evalout import Target, make_figures, make_video, print_table, robustness, stage
+from mjxpend.evaluate import horizon_steps, rollout_jit, summarize
 from mjxpend.lqr import lqr_gain
 from mjxpend.policy import (
     Policy,
     RunArrays,
     has_selected,
     lqr_policy,
-    mixed_policy,
-    policy_params,
     run_policy,
 )
-from mjxpend.robot import RobotGeometry, load_model, read_geometry
+from mjxpend.ppoconfig import RunConfig, is_network
+from mjxpend.robot import load_model, read_geometry
 
 EVAL_SUBDIR = "eval"
 # Steps x episodes whose trajectories (16 bytes a step) the evaluation keeps: 320 MB.
 MAX_EVAL_TRANSITIONS = 20_000_000
-
-
-@dataclasses.dataclass(frozen=True)
-class Target:
-    """What is evaluated, on which task, and where the results go."""
-
-    controller: str
-    config: TrainConfig  # the checkpoint's config, or the default one for the robot
-    out_dir: Path
-    json_path: Path
-    source: Path | None  # training directory, if any
-    step: int | None  # checkpoint step, if any
-    flat: dict[str, np.ndarray] | None  # checkpoint arrays, if any
-    policy: Policy | None = None  # the checkpoint's policy (None: the LQR, built with its gain)
-
-
-def stage(message: str) -> None:
-    """One progress line on stdout (stderr is kept for warnings and the one error line)."""
-    print(f"[eval] {message}", flush=True)
 
 
 def resolve(ns: Any) -> Target:
@@ -72,6 +53,8 @@ def resolve(ns: Any) -> Target:
     it is final) and the training lock is not taken: a running ``train.py`` is no bar.
     """
     step = flat = policy = None
+    exported = None if ns.policy is None else export.read(ns.policy)
+    robot = ns.robot or (None if exported is None else exported.header["robot"])
     if ns.dir is not None:
         stage(f"loading checkpoint from {ns.dir}")
         config, flat, step, warnings = checkpoint.load(ns.dir, ns.step)
@@ -82,12 +65,20 @@ def resolve(ns: Any) -> Target:
             raise ConfigError(
                 f"--robot {ns.robot} does not match the checkpoint's robot {config.robot}"
             )
-        config = read_choices(config, RunArrays.of(flat), ns)
-        policy = run_policy(config, RunArrays.of(flat), ns.table)
+        config = read_choices(config, flat, ns)
+        policy = run_policy(config, flat, ns.table)  # a table's or a network's
         out_dir = ns.out_dir or Path(ns.dir) / EVAL_SUBDIR
     else:
-        config = TrainConfig(env=envlib.EnvConfig(robot=ns.robot))
-        out_dir = ns.out_dir or Path(f"eval_lqr_{ns.robot}")
+        config = TrainConfig(env=envlib.EnvConfig(robot=robot))
+        out_dir = ns.out_dir or Path(f"eval_lqr_{robot}")
+    # A checkpoint's learner names its controller: "network" for a train.py --algo ppo run.
+    learned = ns.dir is not None and ns.controller == "qlearning" and is_network(config)
+    controller = "network" if learned else ns.controller
+    if exported is not None:
+        config, policy, controller = export.played_task(exported, config, ns.policy, ns.dir)
+        out_dir = ns.out_dir or (
+            out_dir if ns.dir else ns.policy.with_name(f"{ns.policy.stem}_eval")
+        )
     config = dataclasses.replace(config, env=eval_env(config, ns))
     if ns.episodes * config.env.max_steps > MAX_EVAL_TRANSITIONS:
         raise ConfigError(
@@ -99,13 +90,13 @@ def resolve(ns: Any) -> Target:
     folders = [json_path.parent]
     if ns.json is None or not ns.no_plots or ns.video or ns.perturb:
         folders.append(out_dir)
-    for folder in folders:
+    for folder in folders if ns.export is None else []:  # an export writes only its file
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise ConfigError(f"cannot create {folder}: {err.strerror}") from None
     return Target(
-        controller=ns.controller,
+        controller=controller,
         config=config,
         out_dir=out_dir,
         json_path=json_path,
@@ -113,15 +104,42 @@ def resolve(ns: Any) -> Target:
         step=step,
         flat=flat,
         policy=policy,
+        played_file=ns.policy,
     )
 
 
-def read_choices(config: TrainConfig, arrays: RunArrays, ns: Any) -> TrainConfig:
+def played(target: Target, gain: jax.Array) -> Policy:
+    """The policy eval plays: the run's, an exported file's, or the LQR with ``gain``."""
+    if target.controller in ("qlearning", "network") or target.played_file is not None:
+        assert target.policy is not None
+        return target.policy
+    return lqr_policy(gain)
+
+
+def export_policy(target: Target, path: Path) -> export.Exported:
+    """Write the policy ``target`` plays to ``path`` as plain data (``mjxpend.export``)."""
+    dt = export.control_period(target.config.env)
+    gain = lqr_gain(read_geometry(load_model(target.config.robot)).pole_length, dt)
+    source = {"dir": None if target.source is None else str(target.source), "step": target.step}
+    exported = export.pack(played(target, gain), target.config, dt, source)
+    export.write(exported, path)
+    stage(f"wrote {path}: {exported.header['kind']} policy of {target.config.robot}")
+    return exported
+
+
+def read_choices(config: RunConfig, flat: dict[str, np.ndarray], ns: Any) -> RunConfig:
     """``config`` with eval's read-time choices (``--fill-visits``, ``--mirror``), checked.
 
     The trained arrays are the same either way; a selected table stored mirror-averaged
-    cannot be read without the mirror.
+    cannot be read without the mirror. A network has no such choices.
     """
+    if is_network(config):
+        read = {"--fill-visits": ns.fill_visits, "--mirror": ns.mirror}
+        given = [flag for flag, value in read.items() if value is not None]
+        if given:
+            raise ConfigError(f"{given[0]} reads a Q-table; {ns.dir} holds a network (--algo ppo)")
+        return config
+    arrays = RunArrays.of(flat)
     if ns.fill_visits is not None:
         config = validate(dataclasses.replace(config, fill_visits=ns.fill_visits))
     if ns.mirror is not None:
@@ -157,140 +175,6 @@ def eval_env(config: TrainConfig, ns: Any) -> envlib.EnvConfig:
     return validate_env(dataclasses.replace(env, max_steps=steps, randomize=False, **starts))
 
 
-def print_table(result: dict[str, Any]) -> None:
-    """The headline numbers as a two-column table on stdout."""
-    step = result["checkpoint_step"]
-    source = result["policy"] if step is None else f"{result['policy']}, checkpoint step {step}"
-    rows = [
-        ("controller", f"{result['controller']} ({source})"),
-        ("robot", result["robot"]),
-        ("episodes", f"{result['episodes']}"),
-        (
-            "starts",
-            f"tilt U(±{result['init_angle_deg']:g}) deg, rate U(±{result['init_rate_deg']:g}) "
-            "deg/s",
-        ),
-        ("horizon", f"{result['max_steps']} steps ({result['seconds']:g} s)"),
-        ("mean length", f"{result['mean_length']:.1f} / {result['max_steps']}"),
-        ("min length", f"{result['min_length']}"),
-        ("median survival", f"{result['median_survival_s']:.2f} s"),
-        ("success rate", f"{result['success_rate']:.3f}"),
-        ("mean |c|", f"{result['mean_abs_angle_deg']:.3f} deg"),
-        ("max |c|", f"{result['max_abs_angle_deg']:.3f} deg"),
-        ("max |x|", f"{result['max_abs_x_cm']:.3f} cm"),
-    ]
-    if result["physics_faults"]:
-        rows.append(("physics faults", f"{result['physics_faults']}"))
-    width = max(len(k) for k, _ in rows)
-    for k, v in rows:
-        print(f"{k:<{width}}  {v}")
-
-
-def _episode_obs(res: Rollout, index: int) -> np.ndarray:
-    """Observations (L + 1, 4) of one episode from its start to its last alive step."""
-    return np.asarray(res.trajectory[index, : int(res.length[index]) + 1])
-
-
-def make_figures(target: Target, params: envlib.EnvParams, res: Rollout) -> list[str]:
-    """Draw the figures for this target; return their paths."""
-    cfg, env = target.config, target.config.env
-    out = target.out_dir
-    label = "Q-learning" if target.controller == "qlearning" else "LQR baseline"
-    dt = float(params.control_dt)
-    length = np.asarray(res.length)
-    typical, worst = typical_and_worst(length)
-    episodes = [
-        (f"{name}: episode {i}, {length[i] * dt:.2f} of {env.max_steps * dt:g} s", i)
-        for name, i in (("median", typical), ("worst", worst))
-    ]
-    written = [
-        plots.trajectory(
-            [(text, _episode_obs(res, i)) for text, i in episodes],
-            dt,
-            env.angle_limit_deg,
-            env.x_limit_cm,
-            f"{label}, {cfg.robot}: the median and the worst of {length.size} episodes",
-            out / "trajectory.png",
-        )
-    ]
-    if target.source is not None:
-        records = metrics.read(target.source / "metrics.jsonl")
-        if records:
-            written.append(
-                plots.learning_curve(
-                    records,
-                    SOLVED_WINDOW,
-                    SOLVED_RETURN,
-                    f"Q-learning, {cfg.robot}: reward per episode during training",
-                    out / "learning_curve.png",
-                )
-            )
-        else:
-            stage("no metrics.jsonl records: learning curve skipped")
-        assert target.flat is not None and target.policy is not None
-        written.append(
-            plots.policy_maps(
-                np.asarray(target.policy.params),
-                target.flat["visits"],
-                tuple(cfg.bins),
-                tuple(cfg.obs_range),
-                f"{target.policy.description} of {cfg.robot}, checkpoint step {target.step}",
-                out / "policy.png",
-            )
-        )
-    return [str(p) for p in written]
-
-
-def make_video(
-    target: Target, params: envlib.EnvParams, policy: Policy, key: jax.Array
-) -> str | None:
-    """Render the first evaluation episode to MP4; return its path (None if skipped)."""
-    model = load_model(target.config.robot)
-    probe = video.open_renderer(model, 64, 48)
-    if probe is None:  # before compiling the episode, which would be wasted
-        print(video.NO_GL, file=sys.stderr)
-        return None
-    probe.close()
-    stage("video: compiling and running one MJX episode")
-    qpos, length = video.collect_qpos(policy.apply, policy.params, params, key)
-    qpos = np.asarray(qpos)[: int(length) + 1]
-    stage(f"video: rendering {qpos.shape[0]} frames")
-    path = target.out_dir / "episode.mp4"
-    skipped = video.record(qpos, model, float(params.control_dt), path)
-    if skipped:
-        print(skipped, file=sys.stderr)
-        return None
-    return str(path)
-
-
-def robustness(
-    target: Target,
-    params: envlib.EnvParams,
-    geom: RobotGeometry,
-    gain: jax.Array,
-    episodes: int,
-    seed: int,
-) -> dict[str, Any]:
-    """Success rate per perturbation factor for the Q-table (if any) and the LQR baseline."""
-    cfg = target.config
-    names = ["lqr"] if target.policy is None else ["qlearning", "lqr"]
-    table = None if target.policy is None else target.policy.params
-    controllers = {c: policy_params(cfg, table, gain, c) for c in names}
-    table, results = study.run_study(
-        mixed_policy(cfg), controllers, params, geom, cfg.env.init_angle_deg, episodes, seed, stage
-    )
-    report = {
-        "robot": cfg.robot,
-        "checkpoint_step": target.step,
-        **study.report(table, results, episodes, seed),
-    }
-    out = target.out_dir
-    out.mkdir(parents=True, exist_ok=True)
-    checkpoint.write_json_atomic(out / "robustness.json", report)
-    plots.robustness(table, results, episodes, f"Robustness, {cfg.robot}", out / "robustness.png")
-    return report
-
-
 def evaluate(target: Target, ns: Any) -> dict[str, Any]:
     """Run every requested stage for ``target``; return the eval.json contents."""
     t_start = time.perf_counter()
@@ -299,15 +183,23 @@ def evaluate(target: Target, ns: Any) -> dict[str, Any]:
     params = envlib.make_params(cfg.env)
     geom = read_geometry(load_model(cfg.robot))
     gain = lqr_gain(geom.pole_length, float(params.control_dt))
-    policy = target.policy if target.controller == "qlearning" else lqr_policy(gain)
+    policy = played(target, gain)
     episodes = ns.episodes
     key = jax.random.key(ns.seed)
-    stage(f"compiling and running {episodes} {target.controller} episodes")
     t0 = time.perf_counter()
-    res = rollout_jit(policy.apply, policy.params, params, key, episodes, trajectory=True)
-    jax.block_until_ready(res.length)
+    native = None
+    if ns.backend == "native":
+        native = nativeeval.evaluate_native(
+            policy, cfg, params, key, episodes, ns.solver, ns.video, stage
+        )
+        res = native.rollout
+    else:
+        stage(f"compiling and running {episodes} {target.controller} episodes")
+        res = rollout_jit(policy.apply, policy.params, params, key, episodes, trajectory=True)
+        jax.block_until_ready(res.length)
     rollout_s = time.perf_counter() - t0
     result: dict[str, Any] = {
+        "backend": ns.backend,
         "robot": cfg.robot,
         "controller": target.controller,
         "checkpoint_step": target.step,
@@ -321,9 +213,11 @@ def evaluate(target: Target, ns: Any) -> dict[str, Any]:
         "env": dataclasses.asdict(cfg.env),
         "rollout_s": rollout_s,
     }
+    if native is not None:
+        result["native"] = native.settings
     print_table(result)
     if target.controller == "lqr":
-        result["lqr_gain"] = [float(g) for g in np.asarray(gain)]
+        result["lqr_gain"] = [float(g) for g in np.asarray(policy.params)]
     figures: list[str] = []
     if not ns.no_plots:
         stage("drawing figures")
@@ -332,14 +226,15 @@ def evaluate(target: Target, ns: Any) -> dict[str, Any]:
     if ns.video:
         # Episode 0 of the evaluation: the video shows the trajectory figure's episode.
         first_key = jax.random.split(key, episodes)[0]
-        result["video"] = make_video(target, params, policy, first_key)
+        poses = None if native is None else native.poses
+        result["video"] = make_video(target, params, policy, first_key, poses)
     if ns.perturb:
         report = robustness(target, params, geom, gain, ns.perturb_episodes, ns.seed)
         result["robustness"] = str(target.out_dir / "robustness.json")
         push = report["factors"]["push"]
         nominal = push["values"].index(push["nominal"])
         result["robustness_nominal_success"] = {
-            c: push[c]["success_rate"][nominal] for c in ("qlearning", "lqr") if c in push
+            c: push[c]["success_rate"][nominal] for c in (target.controller, "lqr") if c in push
         }
     result["wall_s"] = time.perf_counter() - t_start
     target.json_path.parent.mkdir(parents=True, exist_ok=True)

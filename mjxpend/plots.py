@@ -17,6 +17,7 @@ import numpy as np
 from matplotlib.colors import ListedColormap, LogNorm
 from matplotlib.patches import Patch
 
+from mjxpend.config import TrainConfig
 from mjxpend.qlearning import vote
 
 ANGLE_COLOR = "#c0392b"
@@ -24,7 +25,9 @@ X_COLOR = "#2c6fbb"
 Q_COLOR = "#2c6fbb"
 LQR_COLOR = "#e67e22"
 RAND_COLOR = "#27ae60"
+NET_COLOR = "#8e44ad"
 ACTION_CMAP = ListedColormap(["#5d8ec9", "#e9a03b"])  # 0 backward, 1 forward
+ACTION_NAMES = ("0: move back", "1: move forward")
 DPI = 130
 
 
@@ -156,7 +159,13 @@ def _action_panel(
 
 
 def _count_panel(
-    fig: plt.Figure, ax: plt.Axes, data: np.ndarray, xe: np.ndarray, ye: np.ndarray, name: str
+    fig: plt.Figure,
+    ax: plt.Axes,
+    data: np.ndarray,
+    xe: np.ndarray,
+    ye: np.ndarray,
+    name: str,
+    unit: str = "updates",
 ) -> None:
     """Visit counts on a log colour scale, unvisited cells in grey."""
     ax.set_facecolor("0.85")
@@ -168,7 +177,7 @@ def _count_panel(
         xe, ye, np.where(data > 0, data, np.nan), cmap="viridis", norm=norm, edgecolors="w",
         linewidth=0.4,
     )  # fmt: skip
-    fig.colorbar(mesh, ax=ax, label="updates (log scale)")
+    fig.colorbar(mesh, ax=ax, label=f"{unit} (log scale)")
     ax.set_title(name, fontsize=10)
 
 
@@ -220,6 +229,87 @@ def policy_maps(
     return _save(fig, path)
 
 
+def _cells(obs: np.ndarray, bins: tuple[int, ...], obs_range: tuple[float, ...]) -> np.ndarray:
+    """Cell index per dimension (N, 4) of observations, as ``qlearning.discretize`` bins them."""
+    n, r = np.asarray(bins), np.asarray(obs_range)
+    return np.clip(np.floor((obs + r) / (2 * r) * n), 0, n - 1).astype(int)
+
+
+def network_maps(policy: Any, res: Any, title: str, path: Path, layout: Any = None) -> Path:
+    """A network's greedy action on the table's (c, w) slice at x, v nearest 0, and coverage.
+
+    The action is the network ``policy``'s (a ``policy.Policy`` of a ``NetworkApply``) at
+    the slice's cell centres: ``policy_maps``'s slice of the table ``layout`` (a config
+    with ``bins`` and ``obs_range``; the default table's). Beside it the logit margin on a
+    fine grid of the same slice, and the states the evaluation ``res`` (an
+    ``evaluate.Rollout`` with its trajectory) visited, counted in the table's cells.
+    """
+    layout = TrainConfig() if layout is None else layout
+    apply, params = policy.apply, policy.params
+    shape, obs_range = tuple(layout.bins), tuple(layout.obs_range)
+    lengths = np.asarray(res.length)  # (E,)
+    visited = np.concatenate(
+        [np.asarray(res.trajectory[i, : int(n) + 1]) for i, n in enumerate(lengths)]
+    )  # (N, 4) every evaluation step, starts included
+    ix, iv = (min(int(np.floor(0.5 * n)), n - 1) for n in shape[:2])
+    c_edges = _edges(shape[2], obs_range[2], 180 / np.pi)  # [deg]
+    w_edges = _edges(shape[3], obs_range[3], 180 / np.pi)  # [deg/s]
+    x_edges = _edges(shape[0], obs_range[0], 100.0)  # [cm]
+    v_edges = _edges(shape[1], obs_range[1], 100.0)  # [cm/s]
+    centre = lambda n, r, i: -r + (i + 0.5) * 2 * r / n  # noqa: E731
+    x0, v0 = centre(shape[0], obs_range[0], ix), centre(shape[1], obs_range[1], iv)  # SI
+
+    def slice_obs(nc: int, nw: int) -> np.ndarray:
+        c = np.array([centre(nc, obs_range[2], i) for i in range(nc)])
+        w = np.array([centre(nw, obs_range[3], i) for i in range(nw)])
+        cc, ww = np.meshgrid(c, w, indexing="ij")  # (nc, nw)
+        return np.stack([np.full_like(cc, x0), np.full_like(cc, v0), cc, ww], axis=-1)
+
+    grid = jnp.asarray(slice_obs(shape[2], shape[3]), jnp.float32)  # (C, W, 4)
+    action = np.asarray(jax.vmap(jax.vmap(lambda o: apply(params, o)))(grid)).astype(float)
+    fine = jnp.asarray(slice_obs(8 * shape[2], 8 * shape[3]), jnp.float32)  # (8C, 8W, 4)
+    logits = np.asarray(jax.vmap(jax.vmap(lambda o: apply.logits(params, o)))(fine))
+    margin = logits[..., 1] - logits[..., 0]  # (8C, 8W) forward minus backward
+    cells = _cells(visited, shape, obs_range)  # (N, 4)
+    counts = np.zeros(shape)
+    np.add.at(counts, tuple(cells.T), 1)  # (X, V, C, W) evaluation steps per cell
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8.6))
+    _action_panel(axes[0, 0], action, (c_edges, w_edges, x_edges, v_edges), (ix, iv))
+    # A network acts everywhere: no "never visited" cells in its legend.
+    axes[0, 0].legend(
+        handles=[Patch(color=ACTION_CMAP(a), label=t) for a, t in enumerate(ACTION_NAMES)],
+        loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, frameon=False,
+    )  # fmt: skip
+    top = max(float(np.abs(margin).max()), 1e-6)
+    fc = _edges(8 * shape[2], obs_range[2], 180 / np.pi)  # [deg]
+    fw = _edges(8 * shape[3], obs_range[3], 180 / np.pi)  # [deg/s]
+    mesh = axes[0, 1].pcolormesh(fw, fc, margin, cmap="coolwarm", vmin=-top, vmax=top)
+    mid = lambda e: 0.5 * (e[1:] + e[:-1])  # noqa: E731
+    if margin.min() < 0 < margin.max():
+        axes[0, 1].contour(mid(fw), mid(fc), margin, [0.0], colors="k", linewidths=1.0)
+    fig.colorbar(mesh, ax=axes[0, 1], label="logit forward − backward")
+    axes[0, 1].set_title("the same x, v, finely: the logit margin (black: 0)", fontsize=10)
+    maps = (
+        (axes[1, 0], counts.sum(axis=(0, 1)), w_edges, c_edges, "evaluation steps over x, v"),
+        (axes[1, 1], counts.sum(axis=(2, 3)), v_edges, x_edges, "evaluation steps over c, w"),
+    )
+    for ax_m, data, xe, ye, name in maps:
+        _count_panel(fig, ax_m, data, xe, ye, name, unit="steps")
+    for ax_m in (axes[0, 0], axes[0, 1], axes[1, 0]):
+        ax_m.set_xlabel("pole rate w [deg/s]")
+        ax_m.set_ylabel("pole angle c [deg]")
+    axes[1, 1].set_xlabel("body velocity v [cm/s]")
+    axes[1, 1].set_ylabel("body displacement x [cm]")
+    covered = np.count_nonzero(counts) / counts.size
+    fig.suptitle(
+        f"{title}\nthe evaluation visited {covered:.0%} of the table's {counts.size:,} cells; "
+        "outer cells also hold everything beyond the binned range"
+    )
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def robustness(
     table: Sequence[Any],
     results: dict[str, dict[str, dict[str, list[float]]]],
@@ -239,6 +329,8 @@ def robustness(
         "qlearning_randomized": ("Q-table, --randomize", RAND_COLOR, "D"),
         "lqr_informed": ("LQR re-designed (true params)", LQR_COLOR, "^"),
         "lqr_cells": ("LQR read at cell centres (a table)", LQR_COLOR, "v"),
+        "network_randomized": ("network (PPO), --randomize", NET_COLOR, "P"),
+        "network": ("network (PPO)", NET_COLOR, "P"),
     }
     dashed = {"lqr_informed", "lqr_cells"}
     for ax, factor in zip(axes.flat, table, strict=False):

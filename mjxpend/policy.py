@@ -9,6 +9,10 @@ compiled rollout serves every checkpoint of a layout (``evaluate.rollout_jit``).
 
 ``MixedPolicy`` is one apply for both a table and the LQR, chosen by a traced flag: the
 robustness study plays every controller through one compiled program.
+
+A network run (``ppoconfig.PPOConfig``) plays its actor through ``network.NetworkApply``:
+``run_policy``, ``policy_apply``, ``policy_shapes`` and ``mixed_policy`` pick the kind
+from the config, so every path above plays a network as it plays a table.
 """
 
 from __future__ import annotations
@@ -23,8 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from mjxpend import network
 from mjxpend.config import TrainConfig
 from mjxpend.lqr import lqr_action
+from mjxpend.ppoconfig import PPOConfig, is_network
 from mjxpend.qlearning import cell_centres, greedy_policy, vote
 
 
@@ -74,6 +80,23 @@ def table_apply(config: TrainConfig) -> TableApply:
     return TableApply(tuple(config.bins), tuple(float(r) for r in config.obs_range))
 
 
+def network_apply(config: PPOConfig) -> network.NetworkApply:
+    """The greedy apply of ``config``'s actor network."""
+    return network.NetworkApply(tuple(config.hidden), tuple(float(r) for r in config.obs_range))
+
+
+def policy_apply(config: TrainConfig | PPOConfig) -> PolicyApply:
+    """The greedy apply of a run's policy: its table layout's, or its network's."""
+    return network_apply(config) if is_network(config) else table_apply(config)
+
+
+def policy_shapes(config: TrainConfig | PPOConfig) -> Any:
+    """Shapes of the params ``policy_apply(config)`` takes (``jax.ShapeDtypeStruct`` leaves)."""
+    if is_network(config):
+        return network.actor_shapes(config.hidden)
+    return jax.ShapeDtypeStruct((config.table_rows, 2), jnp.float32)  # (K * S, 2)
+
+
 def lqr_policy(gain: jax.Array) -> Policy:
     """The LQR baseline as a policy."""
     return Policy(LqrApply(), jnp.asarray(gain, jnp.float32), "LQR baseline")
@@ -112,8 +135,58 @@ def has_selected(config: TrainConfig, arrays: RunArrays) -> bool:
     return config.select_every > 0 and arrays.best_q is not None and arrays.best_score >= 0
 
 
-def run_policy(config: TrainConfig, arrays: RunArrays, which: str = "selected") -> Policy:
+@dataclasses.dataclass(frozen=True)
+class NetworkArrays:
+    """The actors of a network run on the host: from a ``ppo.TrainState`` or a checkpoint."""
+
+    actor: Any  # the last actor's params
+    best_actor: Any  # the actor selection kept
+    best_score: float  # its selection score, -1 before any selection
+    best_env_step: int  # env steps when it was kept, -1 before
+
+    @classmethod
+    def of(cls, config: PPOConfig, arrays: Mapping[str, Any] | Any) -> NetworkArrays:
+        """From checkpoint arrays (a mapping, ``checkpoint.flatten_state``'s) or a state."""
+        if isinstance(arrays, Mapping):
+            from mjxpend.checkpoint import unflatten_state  # orbax: only for a checkpoint
+
+            shapes = network.actor_shapes(config.hidden)
+            nets = unflatten_state(arrays, {"actor": shapes, "best_actor": shapes})
+            get = lambda n: nets[n] if n in nets else arrays[n]  # noqa: E731
+        else:
+            get = lambda n: getattr(arrays, n)  # noqa: E731
+        return cls(
+            actor=network.host(get("actor")),
+            best_actor=network.host(get("best_actor")),
+            best_score=float(np.asarray(get("best_score"))),
+            best_env_step=int(np.asarray(get("best_env_step"))),
+        )
+
+
+def network_policy(config: PPOConfig, arrays: Any, which: str = "selected") -> Policy:
+    """A network run's policy: the actor selection kept (``selected``), else the last.
+
+    A network is not averaged over chunks, so ``average`` (what selection scores) is the
+    last actor too.
+    """
+    nets = arrays if isinstance(arrays, NetworkArrays) else NetworkArrays.of(config, arrays)
+    apply = network_apply(config)
+    if which == "selected" and config.select_every > 0 and nets.best_score >= 0:
+        desc = (
+            f"selected network (selection score {nets.best_score:.2f} at env step "
+            f"{nets.best_env_step:,})"
+        )
+        return Policy(apply, nets.best_actor, desc)
+    return Policy(apply, nets.actor, "last network")
+
+
+def run_policy(
+    config: TrainConfig | PPOConfig, arrays: RunArrays | Any, which: str = "selected"
+) -> Policy:
     """The run's policy: ``which`` of ``choices.TABLES``, read as ``config`` reads tables.
+
+    ``arrays`` is a ``RunArrays``, or a state or checkpoint arrays of either learner; a
+    network run's policy is ``network_policy``'s.
 
     ``selected`` is the run's policy: the table selection kept when selection ran, else
     the chunk average when the run averaged, else the last table; ``average`` is the
@@ -122,6 +195,10 @@ def run_policy(config: TrainConfig, arrays: RunArrays, which: str = "selected") 
     one was read so when selection scored it (mirror-averaging it again changes nothing,
     and brings a table selected without ``--mirror`` to it).
     """
+    if is_network(config):
+        return network_policy(config, arrays, which)
+    if not isinstance(arrays, RunArrays):
+        arrays = RunArrays.of(arrays)
     apply = table_apply(config)
     if which == "selected" and has_selected(config, arrays):
         desc = (
@@ -147,7 +224,7 @@ def run_policy(config: TrainConfig, arrays: RunArrays, which: str = "selected") 
 class PolicyParams:
     """Traced inputs of the policy: one compiled rollout serves both controllers."""
 
-    q: jax.Array  # (S, 2) Q-table (zeros for the LQR baseline)
+    q: Any  # (K * S, 2) Q-tables, or a network's actor params (zeros for the LQR baseline)
     gain: jax.Array  # (4,) LQR gain
     use_lqr: jax.Array  # () bool
 
@@ -170,19 +247,32 @@ class MixedPolicy:
         return jnp.where(pp.use_lqr, lqr_action(obs, pp.gain), greedy).astype(jnp.int32)
 
 
-def mixed_policy(config: TrainConfig) -> MixedPolicy:
-    """The policy for ``config``'s table layout."""
+@dataclasses.dataclass(frozen=True)
+class LearnedOrLqr:
+    """``MixedPolicy`` for any learned apply (a network's): ``learned(pp.q, obs)`` or the LQR."""
+
+    learned: PolicyApply
+
+    def __call__(self, pp: PolicyParams, obs: jax.Array) -> jax.Array:
+        """Action (int32) for one observation (4,)."""
+        own = self.learned(pp.q, obs)
+        return jnp.where(pp.use_lqr, lqr_action(obs, pp.gain), own).astype(jnp.int32)
+
+
+def mixed_policy(config: TrainConfig | PPOConfig) -> MixedPolicy | LearnedOrLqr:
+    """The policy-or-LQR apply for ``config``'s table layout (or its network)."""
+    if is_network(config):
+        return LearnedOrLqr(network_apply(config))
     return MixedPolicy(tuple(config.bins), tuple(float(r) for r in config.obs_range))
 
 
 def policy_params(
-    config: TrainConfig, q: np.ndarray | None, gain: jax.Array, controller: str
+    config: TrainConfig | PPOConfig, q: Any | None, gain: jax.Array, controller: str
 ) -> PolicyParams:
-    """Inputs that select ``controller``; without a table ``q`` the table is zeros."""
-    if q is not None:
-        table = jnp.asarray(q, dtype=jnp.float32)
-    else:
-        table = jnp.zeros((config.table_rows, 2), jnp.float32)
+    """Inputs that select ``controller``; without a table (or network) ``q``, zeros."""
+    if q is None:
+        q = jax.tree.map(lambda s: np.zeros(s.shape, np.float32), policy_shapes(config))
+    table = jax.tree.map(lambda a: jnp.asarray(a, dtype=jnp.float32), q)
     return PolicyParams(q=table, gain=gain, use_lqr=jnp.array(controller == "lqr"))
 
 

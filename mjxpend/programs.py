@@ -1,4 +1,7 @@
-"""The run's training programs: plain jit on one device, or sharded over every core."""
+"""The run's training programs: plain jit on one device, or sharded over every core.
+
+Either learner's (``learners.Learner``): the tabular trainer's or PPO's.
+"""
 
 from __future__ import annotations
 
@@ -11,8 +14,7 @@ import numpy as np
 from jax.sharding import Mesh
 
 from mjxpend import distributed
-from mjxpend.config import TrainConfig
-from mjxpend.trainer import Hyper, TrainState, hyper_from_config, make_train
+from mjxpend.learners import learner_of
 
 
 @dataclasses.dataclass(frozen=True)
@@ -20,11 +22,11 @@ class Programs:
     """The run's training functions, on one device or sharded over a mesh (``cores``)."""
 
     params: Any
-    hyper: Hyper  # the config's hyperparameters, laid out where the chunk expects them
-    init: Callable[[], TrainState]  # the fresh state of the config's seed
-    chunk: Callable[[TrainState, Hyper], tuple[TrainState, Any]]  # jitted, donates its state
-    template: Callable[[], TrainState]  # shapes of a state (global when sharded), for restore
-    place_state: Callable[[TrainState], TrainState]  # a restored (host) state onto the devices
+    hyper: Any  # the config's hyperparameters, laid out where the chunk expects them
+    init: Callable[[], Any]  # the fresh state (a learner's TrainState) of the config's seed
+    chunk: Callable[[Any, Any], tuple[Any, Any]]  # jitted, donates its state
+    template: Callable[[], Any]  # shapes of a state (global when sharded), for restore
+    place_state: Callable[[Any], Any]  # a restored (host) state onto the devices
     mesh: Mesh | None  # the devices it is sharded over; None: one device
 
     @property
@@ -33,24 +35,25 @@ class Programs:
         return 1 if self.mesh is None else self.mesh.devices.size
 
 
-def make_programs(config: TrainConfig, mesh: Mesh | None) -> Programs:
+def make_programs(config: Any, mesh: Mesh | None) -> Programs:
     """Init and chunk for ``config``: plain jit on one device, ``shard_map`` over ``mesh``."""
+    learner = learner_of(config)
     key = jax.random.key(config.seed)
     if mesh is None:
-        trainer = make_train(config)
+        trainer = learner.make_train(config)
         return Programs(
             params=trainer.params,
-            hyper=hyper_from_config(config),
+            hyper=learner.hyper(config),
             init=lambda: jax.jit(trainer.init)(key),
             chunk=jax.jit(trainer.chunk, donate_argnums=0),
             template=lambda: jax.eval_shape(trainer.init, key),
             place_state=lambda ts: ts,
             mesh=None,
         )
-    sharded = distributed.make_sharded(config, mesh)
-    hyper = hyper_from_config(config)
+    sharded = distributed.make_sharded(config, mesh, learner)
+    hyper = learner.hyper(config)
 
-    def init() -> TrainState:
+    def init() -> Any:
         return sharded.init(distributed.replicated(mesh, np.int32(config.seed)))
 
     return Programs(

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Any
 
 import orbax.checkpoint as ocp
 
 from mjxpend import checkpoint, metrics
-from mjxpend.config import ConfigError, TrainConfig
+from mjxpend.config import ConfigError
+from mjxpend.ppoconfig import RunConfig, algo_of
 from mjxpend.programs import Programs
 from mjxpend.stored import config_diff
-from mjxpend.trainer import TrainState
 
 
 class NothingToTrainError(Exception):
@@ -19,8 +20,8 @@ class NothingToTrainError(Exception):
 
 
 def restore_or_init(
-    config: TrainConfig, out: Path, programs: Programs
-) -> tuple[TrainState, ocp.CheckpointManager]:
+    config: RunConfig, out: Path, programs: Programs
+) -> tuple[Any, ocp.CheckpointManager]:
     """The state to train from (the newest good checkpoint, or fresh) and its manager.
 
     Refuses a directory that holds checkpoints without ``--resume`` and a resume whose
@@ -48,6 +49,7 @@ def restore_or_init(
         for moved in checkpoint.quarantine_newer(out, step):
             print(f"warning: moved damaged checkpoint to {moved}", file=sys.stderr)
         mngr = checkpoint.manager(out)
+    check_kind(saved, config)
     diff = config_diff(saved, config)
     if diff:
         raise ConfigError(
@@ -60,7 +62,18 @@ def restore_or_init(
     return ts, mngr
 
 
-def check_not_done(config: TrainConfig, out: Path) -> None:
+def check_kind(saved: RunConfig, config: RunConfig) -> None:
+    """``ConfigError`` when ``--resume`` names the other learner than the checkpoint's."""
+    if algo_of(saved) == algo_of(config):
+        return
+    raise ConfigError(
+        f"--resume with --algo {algo_of(config)}: the checkpoint in {config.ckpt_dir} was "
+        f"written by --algo {algo_of(saved)}; resume it with --algo {algo_of(saved)}, or "
+        "choose another --ckpt-dir"
+    )
+
+
+def check_not_done(config: RunConfig, out: Path) -> None:
     """``NothingToTrainError`` if ``--resume`` has no chunk left (read, before compiling).
 
     The newest good checkpoint already covers ``--total-steps``, or it is solved and the
@@ -73,6 +86,7 @@ def check_not_done(config: TrainConfig, out: Path) -> None:
         saved, flat, step, _ = checkpoint.load(out, fallback=True)
     except checkpoint.CheckpointError:
         return  # restore_or_init reports it
+    check_kind(saved, config)  # before anything compiles
     if config_diff(saved, config):
         return
     env_steps = int(flat["env_steps"])

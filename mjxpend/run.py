@@ -21,10 +21,11 @@ import orbax.checkpoint as ocp
 
 from mjxpend import checkpoint, cores, metrics
 from mjxpend.checkpoint import prepare_dir
-from mjxpend.config import TrainConfig, validate
 from mjxpend.evaluate import FINAL_EVAL_EPISODES, Scorer
+from mjxpend.learners import Learner, learner_of
 from mjxpend.loop import Chunk, ProgressBar, run_chunks
-from mjxpend.policy import RunArrays, run_policy
+from mjxpend.policy import run_policy
+from mjxpend.ppoconfig import RunConfig, validate_any
 from mjxpend.programs import make_programs
 from mjxpend.resume import check_not_done, restore_or_init
 from mjxpend.scoring import (
@@ -38,11 +39,12 @@ from mjxpend.scoring import (
 from mjxpend.selection import select_best, selection_due
 from mjxpend.signals import StopFlag, StoppedBySignalError
 from mjxpend.stored import config_to_dict
-from mjxpend.trainer import TrainState
 
 
-def chunk_record(ts: TrainState, log: Any, chunk: int, sps: float, wall: float) -> dict[str, Any]:
-    """The metrics line of one chunk (``metrics.jsonl``)."""
+def chunk_record(
+    ts: Any, log: Any, chunk: int, sps: float, wall: float, figures: dict[str, float]
+) -> dict[str, Any]:
+    """The metrics line of one chunk (``metrics.jsonl``); ``figures``: the learner's own."""
     done = np.asarray(log.done)  # (T, B)
     returns = np.asarray(log.returns)[done]  # completion order: time-major, env order
     return {
@@ -52,8 +54,7 @@ def chunk_record(ts: TrainState, log: Any, chunk: int, sps: float, wall: float) 
         "episodes": int(ts.episodes),
         "returns": [int(r) for r in returns],
         "mean_return_window": float(np.mean(np.asarray(ts.recent))),
-        "epsilon": float(np.asarray(log.epsilon)[-1]),
-        "alpha": float(np.asarray(log.alpha)[-1]),
+        **figures,  # the table's epsilon and alpha, a network's update figures
         "sps": sps,
         "wall_s": wall,
         "physics_faults": int(ts.physics_faults),
@@ -62,14 +63,13 @@ def chunk_record(ts: TrainState, log: Any, chunk: int, sps: float, wall: float) 
     }
 
 
-def postfix(chunk: Chunk) -> dict[str, Any]:
+def postfix(chunk: Chunk, learner: Learner) -> dict[str, Any]:
     """The progress bar's figures of a chunk, from its metrics line."""
     record = chunk.record
     out = {
         "ep": record["episodes"],
         "mean50": f"{record['mean_return_window']:.0f}",
-        "eps": f"{record['epsilon']:.3f}",
-        "alpha": f"{record['alpha']:.3f}",
+        **{name: format(record[key], spec) for name, key, spec in learner.bar},
         "sps": f"{record['sps']:,.0f}",
         "solved": f"@{record['solved_at_episode']}" if record["solved"] else "no",
     }
@@ -82,7 +82,7 @@ def postfix(chunk: Chunk) -> dict[str, Any]:
 class Driver:
     """train.py's callbacks of the chunk loop, and what they measured for the summary."""
 
-    config: TrainConfig
+    config: RunConfig
     out: Path
     mngr: ocp.CheckpointManager
     stop: StopFlag
@@ -109,7 +109,8 @@ class Driver:
         if bool(ts.solved) and self.solved_wall is None:
             self.solved_wall = time.perf_counter() - self.t_start
         wall = time.perf_counter() - self.t_start
-        chunk.record.update(chunk_record(ts, chunk.log, chunk.index, sps, wall))
+        figures = learner_of(config).record(chunk.log)
+        chunk.record.update(chunk_record(ts, chunk.log, chunk.index, sps, wall, figures))
 
     def select(self, chunk: Chunk) -> None:
         """Score the run's candidate table when selection is due (``--select-every``)."""
@@ -137,7 +138,7 @@ class Driver:
             self.interrupted = self.stop.signal
             chunk.stop = True
 
-    def write(self, ts: TrainState) -> None:
+    def write(self, ts: Any) -> None:
         """Save ``ts`` unless it is saved already; a signal waits for the save."""
         if self.last_saved == int(ts.iteration):
             return
@@ -146,16 +147,14 @@ class Driver:
         self.last_saved = int(ts.iteration)
 
 
-def train_chunks(
-    driver: Driver, ts: TrainState, chunk_fn: Any, hyper: Any, progress: bool
-) -> TrainState:
+def train_chunks(driver: Driver, ts: Any, chunk_fn: Any, hyper: Any, progress: bool) -> Any:
     """Run the remaining chunks through the loop; the last state is saved."""
     config = driver.config
     bar = ProgressBar(
         total=config.num_chunks * config.chunk_iters * config.num_envs,
         initial=int(ts.env_steps),
         step=config.chunk_iters * config.num_envs,
-        postfix=postfix,
+        postfix=functools.partial(postfix, learner=learner_of(config)),
         enabled=progress,
     )
     callbacks = (driver.signals, driver.timing, driver.select, driver.metrics, bar, driver.save)
@@ -178,7 +177,7 @@ def train_chunks(
     return ts
 
 
-def summarize_run(config: TrainConfig, ts: TrainState, driver: Driver) -> dict[str, Any]:
+def summarize_run(config: RunConfig, ts: Any, driver: Driver) -> dict[str, Any]:
     """The summary of a finished (or interrupted) run, before its final evaluation."""
     steps_here = int(ts.env_steps) - driver.start_chunk * config.chunk_iters * config.num_envs
     summary: dict[str, Any] = {
@@ -205,7 +204,7 @@ def summarize_run(config: TrainConfig, ts: TrainState, driver: Driver) -> dict[s
     return summary
 
 
-def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL_EPISODES) -> dict:
+def run(config: RunConfig, progress: bool = True, final_eval: int = FINAL_EVAL_EPISODES) -> dict:
     """Train per ``config`` in ``config.ckpt_dir``; return the summary (also written).
 
     Raises ``resume.NothingToTrainError`` for a resumed run with nothing left,
@@ -214,7 +213,7 @@ def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL
     trains in the directory and ``checkpoint.WriteError`` when a file of the run cannot
     be written.
     """
-    validate(config)
+    validate_any(config)
     out = prepare_dir(config.ckpt_dir)
     with StopFlag() as stop, checkpoint.dir_lock(out):
         check_not_done(config, out)
@@ -222,7 +221,7 @@ def run(config: TrainConfig, progress: bool = True, final_eval: int = FINAL_EVAL
 
 
 def _run_locked(
-    config: TrainConfig, out: Path, stop: StopFlag, progress: bool, final_eval: int
+    config: RunConfig, out: Path, stop: StopFlag, progress: bool, final_eval: int
 ) -> dict:
     t_start = time.perf_counter()
     programs = make_programs(config, cores.training_mesh(config))
@@ -273,16 +272,14 @@ def _run_locked(
     return summary
 
 
-def _final_scores(
-    config: TrainConfig, control_dt: float, ts: TrainState, score: Scorer, calls: int
-) -> dict:
+def _final_scores(config: RunConfig, control_dt: float, ts: Any, score: Scorer, calls: int) -> dict:
     """The run's policy (with selection: the selected table) on the final episodes.
 
     The last table is not played again: its selection score (``selection_score_last_table``)
     is in the summary, and ``eval.py DIR --table last`` plays it on any episodes.
     """
     t_eval = time.perf_counter()
-    policy = run_policy(config, RunArrays.of(ts), "selected")
+    policy = run_policy(config, ts, "selected")
     out = final_evaluation(config, control_dt, policy, score, calls)
     out["final_eval_s"] = time.perf_counter() - t_eval
     return out

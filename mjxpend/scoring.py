@@ -1,9 +1,10 @@
 """The run's greedy scoring: the programs selection and the final test play, and the test.
 
 A scoring program is ``(policy params, key) -> survived (E,)`` of the run's policy apply
-(``policy.table_apply``) on fresh episodes: one shape serves selection and the final
-test (``final_batch``). It compiles on a worker thread beside the training chunk
-(``CompiledAside``), with XLA:CPU's elemental emitters (``SCORING_CPU_OPTIONS``).
+(``policy.policy_apply``: a table's or a network's) on fresh episodes: one shape serves
+selection and the final test (``final_batch``). It compiles on a worker thread beside the
+training chunk (``CompiledAside``), with XLA:CPU's elemental emitters
+(``SCORING_CPU_OPTIONS``).
 """
 
 from __future__ import annotations
@@ -13,12 +14,11 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
 from mjxpend import env as envlib
-from mjxpend.config import PAPER_EPISODE_STEPS, TrainConfig
+from mjxpend.config import PAPER_EPISODE_STEPS
 from mjxpend.evaluate import (
     Scorer,
     eval_key,
@@ -28,7 +28,8 @@ from mjxpend.evaluate import (
     scorer_sharded,
     success_rate,
 )
-from mjxpend.policy import Policy, table_apply
+from mjxpend.policy import Policy, policy_apply, policy_shapes
+from mjxpend.ppoconfig import RunConfig
 
 # XLA:CPU's elemental emitters for the run's greedy scoring (selection, final test): in
 # a 20 x 60 s rollout they compiled ~2 s faster and ran ~10 % faster than the default
@@ -39,18 +40,18 @@ SCORING_CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
 def make_scorer(
-    config: TrainConfig,
+    config: RunConfig,
     params: envlib.EnvParams,
     episodes: int,
     steps: int,
     mesh: Mesh | None = None,
 ) -> Scorer:
-    """Jitted ``(table, key) -> survived (E,)`` of the run's greedy tables; compiles once.
+    """Jitted ``(policy params, key) -> survived (E,)`` of the run's greedy policy; compiles once.
 
     With a ``mesh`` whose size divides ``episodes`` the episodes are split over its
     devices. On the CPU it compiles with ``SCORING_CPU_OPTIONS``.
     """
-    apply = table_apply(config)
+    apply = policy_apply(config)
     options = SCORING_CPU_OPTIONS if jax.default_backend() == "cpu" else None
     if mesh is not None and episodes % mesh.devices.size == 0:
         fn = scorer_sharded(apply, params, episodes, steps, mesh)
@@ -68,8 +69,8 @@ class CompiledAside:
     call; a ``fn`` that is not jitted (no ``lower``) is called as it is.
     """
 
-    def __init__(self, fn: Scorer, config: TrainConfig) -> None:
-        table = jax.ShapeDtypeStruct((config.table_rows, 2), jnp.float32)  # (K * S, 2)
+    def __init__(self, fn: Scorer, config: RunConfig) -> None:
+        table = policy_shapes(config)  # (K * S, 2) tables, or a network's params
         self._compiled: Callable[[Any, jax.Array], jax.Array] = fn
         self._error: BaseException | None = None
         lower = getattr(fn, "lower", None)
@@ -88,32 +89,33 @@ class CompiledAside:
             self._thread.start()
 
     def __call__(self, q: Any, key: jax.Array) -> jax.Array:
-        """Steps survived (E,) by the greedy table ``q`` (K * S, 2) from ``key``'s starts."""
+        """Steps survived (E,) by the greedy policy ``q`` (a table (K * S, 2) or a network's
+        params) from ``key``'s starts."""
         if self._thread is not None:
             self._thread.join()
         if self._error is not None:
             raise self._error
-        return self._compiled(np.asarray(q, np.float32), key)
+        return self._compiled(jax.tree.map(lambda a: np.asarray(a, np.float32), q), key)
 
 
-def balance_steps(config: TrainConfig, control_dt: float) -> int:
+def balance_steps(config: RunConfig, control_dt: float) -> int:
     """Steps of the final balance test (``--balance-seconds``); 0 skips it."""
     return horizon_steps(config.balance_seconds, control_dt) if config.balance_seconds else 0
 
 
-def final_horizon(config: TrainConfig, control_dt: float) -> int:
+def final_horizon(config: RunConfig, control_dt: float) -> int:
     """Steps of the final test's episodes: the longer of the paper's and the balance test's."""
     return max(PAPER_EPISODE_STEPS, balance_steps(config, control_dt))
 
 
-def selection_steps(config: TrainConfig, control_dt: float) -> int:
+def selection_steps(config: RunConfig, control_dt: float) -> int:
     """Steps of a selection episode: ``--select-seconds`` (at least one), or the paper's."""
     if config.select_seconds:
         return horizon_steps(config.select_seconds, control_dt)
     return PAPER_EPISODE_STEPS
 
 
-def final_batch(config: TrainConfig, control_dt: float, episodes: int) -> int:
+def final_batch(config: RunConfig, control_dt: float, episodes: int) -> int:
     """Episodes per call of the final test: selection's own program where its shape fits.
 
     Selection (20 episodes of a minute by default) and the final test (100 of a minute)
@@ -129,7 +131,7 @@ def final_batch(config: TrainConfig, control_dt: float, episodes: int) -> int:
 
 
 def final_evaluation(
-    config: TrainConfig, control_dt: float, policy: Policy, score: Scorer, calls: int
+    config: RunConfig, control_dt: float, policy: Policy, score: Scorer, calls: int
 ) -> dict[str, Any]:
     """The run's policy on fresh training starts (never selection's): ``calls`` batches.
 

@@ -1,9 +1,10 @@
 """Configs as stored JSON: the round trip, what a resume may change, deleted fields.
 
-A checkpoint stores its ``TrainConfig`` as JSON (``checkpoint.save``); ``config_from_dict``
-checks it back field by field. A field deleted since the checkpoint was written
-(``RETIRED_FIELDS``) is dropped where its stored value is today's behaviour, and refused
-by name otherwise.
+A checkpoint stores its ``TrainConfig`` (or a network run's ``PPOConfig``) as JSON with
+the learner that wrote it (``"algo"``; a config stored before there were two has none and
+is a table's); ``config_from_dict`` checks it back field by field, as its own class. A
+field deleted since the checkpoint was written (``RETIRED_FIELDS``) is dropped where its
+stored value is today's behaviour, and refused by name otherwise.
 """
 
 from __future__ import annotations
@@ -22,7 +23,10 @@ from mjxpend.config import (
     TrainConfig,
     validate,
 )
+from mjxpend.ppoconfig import ALGOS, PPOConfig, RunConfig, algo_of, validate_ppo
 from mjxpend.task import RETIRED_ENV_FIELDS
+
+ALGO_KEY = "algo"  # the stored config's learner, beside its fields
 
 # Fields a resumed run may change: the budget and where/how it is saved.
 RESUMABLE_FIELDS: frozenset[str] = frozenset(
@@ -60,9 +64,9 @@ RETIRED_FIELDS: dict[str, Any] = {
 }
 
 
-def config_to_dict(config: TrainConfig) -> dict[str, Any]:
-    """JSON-ready dict of a config (tuples become lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(config)))
+def config_to_dict(config: RunConfig) -> dict[str, Any]:
+    """JSON-ready dict of a config (tuples become lists), with the learner's ``algo``."""
+    return {ALGO_KEY: algo_of(config), **json.loads(json.dumps(dataclasses.asdict(config)))}
 
 
 def drop_retired(data: dict[str, Any], retired: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -130,12 +134,23 @@ def _from_dict(cls: type, data: Any, prefix: str = "") -> Any:
     return cls(**kwargs)
 
 
-def config_from_dict(data: Any) -> TrainConfig:
+def config_from_dict(data: Any) -> RunConfig:
     """Rebuild and validate a config from its JSON form; unknown/ill-typed fields fail.
 
-    A field of ``STORED_BEFORE`` the JSON lacks takes its value there, not the default; a
-    deleted field (``RETIRED_FIELDS``) is dropped where its value is today's behaviour.
+    Its ``algo`` picks the class (none: a table's ``TrainConfig``). A field of
+    ``STORED_BEFORE`` the JSON lacks takes its value there, not the default; a deleted
+    field (``RETIRED_FIELDS``) is dropped where its value is today's behaviour.
     """
+    algo = data.get(ALGO_KEY, "qlearning") if isinstance(data, dict) else "qlearning"
+    if algo not in ALGOS:
+        raise ConfigError(f"the stored config's algo {algo!r} is none of {', '.join(ALGOS)}")
+    if isinstance(data, dict):
+        data = {k: v for k, v in data.items() if k != ALGO_KEY}
+    if algo == "ppo":
+        try:
+            return validate_ppo(_from_dict(PPOConfig, data))
+        except (TypeError, ValueError) as err:
+            raise ConfigError(str(err)) from None
     if isinstance(data, dict):
         data = {**{k: v for k, v in STORED_BEFORE.items() if k not in data}, **data}
         data = drop_retired(data, RETIRED_FIELDS)
@@ -147,10 +162,13 @@ def config_from_dict(data: Any) -> TrainConfig:
         raise ConfigError(str(err)) from None
 
 
-def config_diff(
-    a: TrainConfig, b: TrainConfig, ignore: frozenset[str] = RESUMABLE_FIELDS
-) -> list[str]:
-    """Dotted names of fields that differ between two configs (``ignore`` skipped)."""
+def config_diff(a: RunConfig, b: RunConfig, ignore: frozenset[str] = RESUMABLE_FIELDS) -> list[str]:
+    """Dotted names of fields that differ between two configs (``ignore`` skipped).
+
+    Configs of two learners differ in ``algo`` alone: their fields are not comparable.
+    """
+    if algo_of(a) != algo_of(b):
+        return [ALGO_KEY]
     da, db = config_to_dict(a), config_to_dict(b)
     out = []
     for key in da:

@@ -3,7 +3,8 @@
 Every episode carries its own ``perturb.Perturbation`` (vmapped), so one compiled
 rollout covers every factor value at once, and every controller meets the same starts,
 pushes and noise: a paired comparison. The controllers are ``StudyPolicy`` params: a
-Q-table or the nominal LQR through ``policy.MixedPolicy``, or the LQR re-designed per
+Q-table or the nominal LQR through ``policy.MixedPolicy``, a network through
+``policy.LearnedOrLqr`` (``run_study``'s ``policies``), or the LQR re-designed per
 episode with its true parameters (``informed``).
 """
 
@@ -39,7 +40,7 @@ from mjxpend.perturb import (
     grid,
     max_delay,
 )
-from mjxpend.policy import MixedPolicy, PolicyParams
+from mjxpend.policy import LearnedOrLqr, MixedPolicy, PolicyParams
 from mjxpend.randomize import Bodies
 from mjxpend.robot import RobotGeometry
 
@@ -70,7 +71,7 @@ class StudyPolicy:
     ``MixedPolicy`` (the Q-tables and the nominal LQR).
     """
 
-    inner: MixedPolicy
+    inner: MixedPolicy | LearnedOrLqr
 
     def __call__(self, pp: tuple[PolicyParams, Informed], obs: jax.Array) -> jax.Array:
         """Action (int32) for one sensed observation (4,)."""
@@ -177,7 +178,7 @@ def summarize(
 
 
 def run_study(
-    policy: MixedPolicy,
+    policy: MixedPolicy | LearnedOrLqr,
     controllers: dict[str, Any],
     params: envlib.EnvParams,
     geom: RobotGeometry,
@@ -187,11 +188,13 @@ def run_study(
     log: Callable[[str], None],
     table: tuple[Factor, ...] | None = None,
     with_starts: bool = False,
+    policies: dict[str, MixedPolicy | LearnedOrLqr] | None = None,
 ) -> tuple[Any, ...]:
     """(factors, per-controller ``summarize``) of the study; ``controllers``: name -> params.
 
     With ``with_starts`` a third item maps each controller to its episodes' true start
-    observations (N, 4).
+    observations (N, 4). ``policies`` names the controllers played through another apply
+    than ``policy`` (a network beside tables: its params are that apply's).
 
     A controller's params are ``PolicyParams`` (the nominal LQR gain for an LQR), or the
     string ``"lqr_informed"``: the LQR re-designed per episode (``informed``), run only
@@ -205,6 +208,7 @@ def run_study(
     perts = grid(k_grid, params, table, episodes)
     n = int(perts.push.shape[0])
     wrapped = StudyPolicy(policy)
+    own = {name: StudyPolicy(p) for name, p in (policies or {}).items()}
     results: dict[str, Any] = {}
     raw: dict[str, tuple[np.ndarray, ...]] = {}
     for name, pp in controllers.items():
@@ -216,8 +220,8 @@ def run_study(
             )  # fmt: skip
         else:
             log(f"perturb: {name} on {n} episodes ({len(table)} factors)")
-            out = study(wrapped, pp, uninformed(pp.gain, n), params, perts, k_run, ids,
-                        episodes, delay_max)  # fmt: skip
+            out = study(own.get(name, wrapped), pp, uninformed(pp.gain, n), params, perts,
+                        k_run, ids, episodes, delay_max)  # fmt: skip
             lengths, survived, starts = (np.asarray(a) for a in out)
         raw[name] = (lengths, survived, starts)
         results[name] = summarize(table, episodes, lengths, survived)

@@ -1,7 +1,9 @@
 """``train.py``: train one run (or a vmapped sweep) and print its summary.
 
 Every ``TrainConfig`` field is a flag (``cli.build_parser``); ``--sweep`` and
-``--seeds`` train a grid as one program (``sweep.py``).
+``--seeds`` train a grid as one program (``sweep.py``). ``--algo ppo`` trains the neural
+policy instead (``ppo.py``): its flags are ``ppoconfig.PPOConfig``'s fields, generated the
+same way, and the run goes through the same driver (``run.py``), exit codes included.
 
 Exit codes, each failure one ``error: ...`` line on stderr and never a traceback:
 
@@ -22,6 +24,7 @@ Exit codes, each failure one ``error: ...`` line on stderr and never a traceback
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -30,6 +33,15 @@ from typing import Any, NamedTuple
 # error) before JAX, MuJoCo and orbax load, which takes seconds (``train``).
 from mjxpend.cli import EXIT_USAGE, Parser, build_parser, config_from_args, fail
 from mjxpend.config import ConfigError, TrainConfig, validate
+from mjxpend.ppoconfig import (
+    ALGOS,
+    PPO_PRESETS,
+    PPOConfig,
+    RunConfig,
+    is_network,
+    ppo_preset,
+    validate_ppo,
+)
 
 # The balance the project aims for: 95 % of fresh 60 s episodes (docs/learning.md, "Balance").
 BALANCE_TARGET = 0.95
@@ -42,24 +54,33 @@ SELECT_REMEDY = (
 )
 EXIT_INTERRUPTED = 130
 EXIT_IOERR = 74
+ALGO_HELP = (
+    "the learner: qlearning (Q-tables, the paper's) or ppo (a neural policy; "
+    "train.py --algo ppo --help lists its flags; docs/neural.md) (default: qlearning)"
+)
+PPO_PRESET_HELP = (
+    "base settings the other flags override: default (a network that balances; "
+    "docs/neural.md) or randomized (--randomize, the model-error study's network; "
+    "docs/robustness.md) (default: default)"
+)
 
 
 class TrainRequest(NamedTuple):
     """What ``train.py``'s flags ask for: one run, or a sweep grid (``seeds`` per setting)."""
 
-    config: TrainConfig
+    config: RunConfig
     grid: dict[str, list[float]] | None
     seeds: int | None
 
 
-def print_sweep(config: TrainConfig) -> None:
+def print_sweep(config: RunConfig) -> None:
     """The sweep's markdown table and the files it wrote."""
     out = Path(config.ckpt_dir)
     print((out / "sweep.md").read_text(), end="")
     print(f"wrote {out / 'sweep.json'}, sweep.md, sweep.png")
 
 
-def print_summary(config: TrainConfig, summary: dict[str, Any]) -> None:
+def print_summary(config: RunConfig, summary: dict[str, Any]) -> None:
     """The run's headline numbers, its greedy success and where it was written."""
     keys = ("robot", "seed", "solved", "solved_at_episode", "episodes", "env_steps")
     print(" ".join(f"{k}={summary[k]}" for k in keys))
@@ -73,13 +94,14 @@ def print_summary(config: TrainConfig, summary: dict[str, Any]) -> None:
             f"{summary['greedy_episodes']} fresh episodes"
         )
         if "selection_score" in summary:
+            kind = "network" if is_network(config) else "table"
             line += (
-                f": the selected table (env step {summary['selected_env_step']:,}, selection "
+                f": the selected {kind} (env step {summary['selected_env_step']:,}, selection "
                 f"score {summary['selection_score']:.2f})"
             )
             last = summary.get("selection_score_last_table")
             if last is not None:
-                line += f"; the last table's selection score {last:.2f}"
+                line += f"; the last {kind}'s selection score {last:.2f}"
         print(line)
     if "balance_success_rate" in summary:
         print(
@@ -98,9 +120,34 @@ def print_summary(config: TrainConfig, summary: dict[str, Any]) -> None:
     print(f"wrote {config.ckpt_dir}")
 
 
-def make_parser() -> Parser:
-    """The command line of ``train.py``: every config field, ``--sweep`` and ``--seeds``."""
+def add_algo(parser: argparse.ArgumentParser) -> None:
+    """``--algo``: which learner's flags the command line takes."""
+    parser.add_argument("--algo", choices=ALGOS, default="qlearning", help=ALGO_HELP)
+
+
+def requested_algo(argv: list[str] | None) -> str:
+    """The ``--algo`` of a command line (read first: it picks the flags); bad ones exit 2."""
+    pre = Parser(prog="train.py", add_help=False)
+    add_algo(pre)
+    known, _ = pre.parse_known_args(argv)
+    return known.algo
+
+
+def make_parser(algo: str = "qlearning") -> Parser:
+    """The command line of ``train.py``: every config field of ``algo``'s learner, with
+    ``--sweep`` and ``--seeds`` for the table's."""
+    if algo == "ppo":
+        parser = build_parser(
+            "train.py",
+            "PPO: a neural policy on a quadruped balancing a pole (train.py --help: the table).",
+            cls=PPOConfig,
+            presets=PPO_PRESETS,
+            preset_help=PPO_PRESET_HELP,
+        )
+        add_algo(parser)
+        return parser
     parser = build_parser("train.py", "Tabular Q-learning on a quadruped balancing a pole.")
+    add_algo(parser)
     parser.add_argument(
         "--sweep",
         nargs="+",
@@ -113,7 +160,11 @@ def make_parser() -> Parser:
 
 def parse_config(argv: list[str] | None) -> TrainRequest:
     """Flags -> a validated request, without compiling; ``ConfigError`` or ``SystemExit(2)``."""
-    ns = make_parser().parse_args(argv)
+    algo = requested_algo(argv)
+    ns = make_parser(algo).parse_args(argv)
+    ns.__dict__.pop("algo")
+    if algo == "ppo":
+        return TrainRequest(validate_ppo(config_from_args(ns, presets=ppo_preset)), None, None)
     sweep_items, seeds = ns.__dict__.pop("sweep", None), ns.__dict__.pop("seeds", None)
     config = validate(config_from_args(ns))
     if sweep_items is None and seeds is None:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from benchmarks import native_peer as peer
-from mjxpend import controller
+from mjxpend import controller, native
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig
 from mjxpend.env import EnvConfig
@@ -133,9 +133,9 @@ def test_sps_smoke(tmp_path: Path) -> None:
 
 
 def test_native_peer_matches_jax(params1: envlib.EnvParams) -> None:
-    """The numpy ports the native peer uses agree with the JAX originals."""
+    """The numpy ports the native peer uses (``mjxpend.native``) agree with the JAX originals."""
     env_config = EnvConfig(robot="model1")
-    k = peer.PeerConsts.from_model(load_model("model1"), env_config)
+    k = native.NativeConsts.from_model(load_model("model1"), env_config)
     np.testing.assert_allclose(k.init_qpos, params1.init_qpos, atol=1e-6)
     np.testing.assert_allclose(k.q_stand, params1.q_stand, atol=1e-6)
     np.testing.assert_allclose(k.control_dt, float(params1.control_dt), rtol=1e-6)
@@ -145,7 +145,7 @@ def test_native_peer_matches_jax(params1: envlib.EnvParams) -> None:
     for _ in range(20):
         q_cmd = k.q_stand + rng.normal(0.0, 0.02, 12)
         b_cmd, action = float(rng.normal(0.0, 0.01)), int(rng.integers(2))
-        q_np, b_np = peer.command_np(q_cmd, b_cmd, action, k)
+        q_np, b_np = native.command_np(q_cmd, b_cmd, action, k)
         q_jx, b_jx = controller.command(
             jnp.asarray(q_cmd, jnp.float32),
             jnp.float32(b_cmd),
@@ -160,7 +160,7 @@ def test_native_peer_matches_jax(params1: envlib.EnvParams) -> None:
         qvel = rng.normal(0.0, 0.1, k.init_qvel.shape)
         data = SimpleNamespace(qpos=jnp.asarray(qpos), qvel=jnp.asarray(qvel))
         np.testing.assert_allclose(
-            peer.observe_np(qpos, qvel, k), envlib.observe(data, params1), atol=1e-5
+            native.observe_np(qpos, qvel, k), envlib.observe(data, params1), atol=1e-5
         )
 
     config = TrainConfig(env=env_config)
@@ -211,13 +211,13 @@ def test_batched_peer_steps_like_one_env_peer() -> None:
     # 12 steps per episode: the comparison crosses a truncation and its auto-reset.
     env_config = EnvConfig(robot="model1", max_steps=12)
     model = load_model("model1")
-    k = peer.PeerConsts.from_model(model, env_config)
+    k = native.NativeConsts.from_model(model, env_config)
     n, steps = 8, 30
     batched = {
-        kind: peer.NativeEnvs(model, k, n, np.random.default_rng(1), physics=kind, threads=2)
-        for kind in peer.PHYSICS
+        kind: native.NativeEnvs(model, k, n, np.random.default_rng(1), physics=kind, threads=2)
+        for kind in native.PHYSICS
     }
-    singles = [peer.NativeEnvs(model, k, 1, np.random.default_rng(2)) for _ in range(n)]
+    singles = [native.NativeEnvs(model, k, 1, np.random.default_rng(2)) for _ in range(n)]
     actions = np.random.default_rng(3).integers(0, 2, (steps, n))  # (T, B)
     for t in range(steps):
         if t % env_config.max_steps == 0:

@@ -140,6 +140,8 @@ def test_console_scripts(capsys: pytest.CaptureFixture[str]) -> None:
         ("train.py", ["--help"]),
         ("train.py", ["--robot", "model9"]),  # a usage error: exit 2, one line
         ("train.py", ["--bins", "8,6,16"]),  # one caught by config.validate
+        ("train.py", ["--algo", "ppo", "--help"]),
+        ("train.py", ["--algo", "ppo", "--gae-lambda", "2"]),  # ppoconfig.validate_ppo
         ("eval.py", ["--help"]),
         ("eval.py", ["--episodes", "0"]),
     ],
@@ -157,7 +159,7 @@ def test_flags_are_checked_before_jax_or_mujoco_loads(script: str, argv: list[st
     )
     proc = run_script(["-c", code], timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    code_expected = 0 if argv == ["--help"] else 2
+    code_expected = 0 if "--help" in argv else 2
     assert proc.stdout.strip().splitlines()[-1] == f"exit {code_expected} loaded []", proc.stdout
     if code_expected:
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
