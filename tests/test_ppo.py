@@ -441,3 +441,24 @@ def test_network_exports_and_plays_in_numpy_and_natively(
             results[name, backend] = json.loads(out.read_text())["success_rate"]
     assert results["run", "mjx"] == results["file", "mjx"]
     assert results["run", "native"] == results["file", "native"]
+
+
+@pytest.mark.slow
+def test_eval_perturb_plays_a_network_beside_the_lqr(
+    tmp_path: Path, ppo_run: SimpleNamespace
+) -> None:
+    """``eval.py DIR --perturb`` on a network checkpoint: the task's study with the network
+    and the LQR on every factor value, its JSON and figure."""
+    out = tmp_path / "eval"
+    argv = [str(ppo_run.dir), *EVAL_SHAPE, "--no-plots", "--out-dir", str(out)]
+    assert evalcli.main([*argv, "--perturb", "--perturb-episodes", "2"]) == 0
+    report = json.loads((out / "robustness.json").read_text())
+    assert report["factors"], report
+    for name, factor in report["factors"].items():
+        for controller in ("network", "lqr"):
+            rates = factor[controller]["success_rate"]
+            assert len(rates) == len(factor["values"]), name
+            assert all(0.0 <= r <= 1.0 for r in rates), (name, controller)
+    assert (out / "robustness.png").stat().st_size > 10_000
+    result = json.loads((out / "eval.json").read_text())
+    assert set(result["robustness_nominal_success"]) == {"network", "lqr"}
