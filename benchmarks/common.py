@@ -87,6 +87,28 @@ def set_persistent_cache(cache_dir: str | None) -> None:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def paired_rounds(
+    calls: dict[Any, Callable[[], Any]], rounds: int, warm: bool = True
+) -> tuple[dict[Any, list[float]], dict[Any, list[Any]]]:
+    """(wall seconds, return values) of each call, every call once per round, in turn.
+
+    With ``warm`` one untimed round first (its values are kept). Each round meets every
+    program under the same host conditions, so a ratio of two calls' seconds within one
+    round is their speed ratio, whatever the load did between rounds.
+    """
+    values: dict[Any, list[Any]] = {name: [] for name in calls}
+    if warm:
+        for name, call in calls.items():
+            values[name].append(call())
+    times: dict[Any, list[float]] = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            values[name].append(call())
+            times[name].append(time.perf_counter() - t0)
+    return times, values
+
+
 def time_calls(fn: Callable[[], Any], repeats: int) -> list[float]:
     """Wall seconds of ``repeats`` calls of blocking ``fn`` after one untimed warm-up call."""
     fn()

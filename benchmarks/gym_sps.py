@@ -172,12 +172,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         calls[name]()  # a carry whose types settle after one call compiles again here
         compile_s[name] = time.perf_counter() - t0
         print(f"[gym_sps] {name}: built and warmed in {compile_s[name]:.1f} s", file=sys.stderr)
-    times: dict[str, list[float]] = {name: [] for name in ENGINES}
-    for _ in range(args.rounds):
-        for name in ENGINES:
-            t0 = time.perf_counter()
-            calls[name]()
-            times[name].append(time.perf_counter() - t0)
+    # Warmed above: a carry whose types settle after one call compiles again on the second.
+    times, _ = common.paired_rounds({n: calls[n] for n in ENGINES}, args.rounds, warm=False)
     steps = {name: args.steps * args.num_envs for name in ENGINES[:4]}
     steps.update(single=args.single_steps, native_single=args.single_steps)
     sps = {name: [steps[name] / t for t in times[name]] for name in ENGINES}

@@ -79,20 +79,6 @@ def native_call(
 Engine = tuple[str, str | None, int | None]  # (engine, solver, threads)
 
 
-def paired(
-    calls: dict[Engine, Callable[[], bool]], rounds: int
-) -> tuple[dict[Engine, list[float]], dict[Engine, bool]]:
-    """(seconds of each engine's calls, all held?): every engine once per round, in turn."""
-    held = {name: call() for name, call in calls.items()}  # the untimed round
-    times: dict[Engine, list[float]] = {name: [] for name in calls}
-    for _ in range(rounds):
-        for name, call in calls.items():
-            t0 = time.perf_counter()
-            held[name] &= call()
-            times[name].append(time.perf_counter() - t0)
-    return times, held
-
-
 def to_markdown(result: dict[str, Any]) -> str:
     """The measurements as a markdown table."""
     s = result["settings"]
@@ -141,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     for threads in sorted({1, usable_cores()}):
         for solver in SOLVERS:
             calls[("native", solver, threads)] = native_call(env, solver, threads, n, steps)
-    times, held = paired(calls, args.repeats)
+    times, values = common.paired_rounds(calls, args.repeats)
+    held = {name: all(v) for name, v in values.items()}  # every call's episodes held
     runs = []
     for name, t in times.items():
         ratios = [m / x for m, x in zip(times[("mjx", None, None)], t, strict=True)]

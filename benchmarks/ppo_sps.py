@@ -4,7 +4,7 @@
    every core as ``train.py`` runs them (``mjxpend.cores``: 4 shards of 64 envs on 2
    cores), compiled in this process, then timed one call each in turn, round after round;
    the ratio is the median of the per-round ratios, so the host's drifting speed is the
-   same on both sides of every ratio (``sps.bench_paired``'s method). Optionally PPO held
+   same on both sides of every ratio (``common.paired_rounds``). Optionally PPO held
    to one device too (``--one-core``).
 2. ``--wall``: the default command of each learner (``train.py --robot R --num-envs 256``
    and the same with ``--algo ppo``) as fresh processes, one after the other, each from
@@ -74,19 +74,6 @@ def program(config: Any) -> tuple[Callable[[], None], dict[str, Any]]:
     return call, {"devices": programs.shards, "compile_s": compile_s}
 
 
-def paired(calls: dict[str, Callable[[], None]], rounds: int) -> dict[str, list[float]]:
-    """Seconds of each call per round, one call of every program per round, in turn."""
-    for call in calls.values():  # one untimed round
-        call()
-    times: dict[str, list[float]] = {name: [] for name in calls}
-    for _ in range(rounds):
-        for name, call in calls.items():
-            t0 = time.perf_counter()
-            call()
-            times[name].append(time.perf_counter() - t0)
-    return times
-
-
 def variant(base: PPOConfig, text: str) -> tuple[str, PPOConfig]:
     """``NAME:FIELD=VALUE,FIELD=VALUE`` -> (name, ``base`` with those fields); ``--variant``."""
     name, _, spec = text.partition(":")
@@ -116,7 +103,7 @@ def measure_sps(ns: argparse.Namespace) -> dict[str, Any]:
     for name, cfg in cfgs.items():
         calls[name], facts[name] = program(cfg)
         print(f"compiled {name}: {facts[name]}", flush=True)
-    times = paired(calls, ns.rounds)
+    times, _ = common.paired_rounds(calls, ns.rounds)
     per_call = ns.num_envs * ns.chunk_iters
     rows = {
         name: {

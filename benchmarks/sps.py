@@ -325,17 +325,9 @@ def bench_paired(calls: dict[str, Callable[[], None]], rounds: int) -> dict[str,
 
     One untimed round first. Every call does the same transitions (the ratio batch, one
     chunk), so a ratio of two engines' seconds within one round is their speed ratio
-    under the same host conditions.
+    under the same host conditions (``common.paired_rounds``).
     """
-    for call in calls.values():
-        call()
-    times: dict[str, list[float]] = {name: [] for name in calls}
-    for _ in range(rounds):
-        for name, call in calls.items():
-            t0 = time.perf_counter()
-            call()
-            times[name].append(time.perf_counter() - t0)
-    return times
+    return common.paired_rounds(calls, rounds)[0]
 
 
 def paired_ratios(times: dict[str, list[float]]) -> dict[str, Any]:

@@ -24,9 +24,16 @@ from flax import struct
 
 from mjxpend import env as envlib
 from mjxpend import network
-from mjxpend.config import PAPER_EPISODE_STEPS, SOLVED_WINDOW
+from mjxpend.config import PAPER_EPISODE_STEPS
 from mjxpend.ppoconfig import PPOConfig
-from mjxpend.trainer import ShardAxis, Trainer, count_episodes, criterion_return, env_step
+from mjxpend.trainer import (
+    ShardAxis,
+    Trainer,
+    count_episodes,
+    criterion_return,
+    env_step,
+    fresh_counters,
+)
 
 
 @struct.dataclass
@@ -176,24 +183,14 @@ def fresh_state(config: PPOConfig, env_state: envlib.State, key: jax.Array) -> T
     k_actor, k_critic, k_train = jax.random.split(key, 3)
     actor = network.init_actor(config.hidden, k_actor)
     critic = network.init_critic(config.hidden, k_critic, config.critic_inputs)
-    zero = jnp.zeros((), jnp.int32)
     return TrainState(
         actor=actor,
         critic=critic,
         opt_state=optimizer(config).init({"actor": actor, "critic": critic}),
         env_state=env_state,
         key=k_train,
-        iteration=zero,
-        env_steps=zero,
-        episodes=zero,
-        recent=jnp.zeros((SOLVED_WINDOW,), jnp.float32),
-        solved=jnp.array(False),
-        solved_at_episode=zero - 1,
-        solved_at_step=zero - 1,
-        physics_faults=zero,
         best_actor=actor,
-        best_score=jnp.float32(-1.0),
-        best_env_step=zero - 1,
+        **fresh_counters(),
     )
 
 

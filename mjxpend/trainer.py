@@ -208,29 +208,40 @@ def shift_history(ts: TrainState, base: jax.Array) -> TrainState:
     return ts.replace(history=h.replace(state=h.state + base, next_state=h.next_state + base))
 
 
+def fresh_counters() -> dict[str, jax.Array]:
+    """The counters, the solved window and the selection score every learner starts with.
+
+    Both learners' states carry these fields under these names: the driver, selection
+    and the summary read them alike.
+    """
+    zero = jnp.zeros((), jnp.int32)
+    return dict(
+        iteration=zero,
+        env_steps=zero,
+        episodes=zero,
+        recent=jnp.zeros((SOLVED_WINDOW,), jnp.float32),  # (W,) returns, oldest first
+        solved=jnp.array(False),
+        solved_at_episode=zero - 1,
+        solved_at_step=zero - 1,
+        physics_faults=zero,
+        best_score=jnp.float32(-1.0),
+        best_env_step=zero - 1,
+    )
+
+
 def fresh_state(
     config: TrainConfig, rows: int, env_state: envlib.State, key: jax.Array, n_local: int
 ) -> TrainState:
     """A state before any training: tables at ``q_start``, counters at zero."""
-    zero = jnp.zeros((), jnp.int32)
     q = jnp.full((rows, 2), config.q_start, jnp.float32)
     return TrainState(
         q=q,
         visits=jnp.zeros((rows, 2), jnp.int32),
         env_state=env_state,
         key=key,
-        iteration=zero,
-        env_steps=zero,
-        episodes=zero,
-        recent=jnp.zeros((SOLVED_WINDOW,), jnp.float32),
-        solved=jnp.array(False),
-        solved_at_episode=zero - 1,
-        solved_at_step=zero - 1,
-        physics_faults=zero,
         avg_q=q,
         best_q=q,
-        best_score=jnp.float32(-1.0),
-        best_env_step=zero - 1,
+        **fresh_counters(),
         history=History.empty(config.n_step, n_local) if config.n_step > 1 else None,
     )
 
