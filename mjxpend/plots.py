@@ -181,6 +181,18 @@ def _count_panel(
     ax.set_title(name, fontsize=10)
 
 
+def _finish_maps(fig: plt.Figure, axes: np.ndarray, visited: str, title: str, path: Path) -> Path:
+    """The 2 x 2 state maps' axis labels and title (``visited``: the coverage line); save."""
+    for ax_m in (axes[0, 0], axes[0, 1], axes[1, 0]):
+        ax_m.set_xlabel("pole rate w [deg/s]")
+        ax_m.set_ylabel("pole angle c [deg]")
+    axes[1, 1].set_xlabel("body velocity v [cm/s]")
+    axes[1, 1].set_ylabel("body displacement x [cm]")
+    fig.suptitle(f"{title}\n{visited}; outer cells also hold everything beyond the binned range")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def policy_maps(
     q: np.ndarray,
     visits: np.ndarray,
@@ -215,18 +227,8 @@ def policy_maps(
     )
     for ax_m, data, xe, ye, name in maps:
         _count_panel(fig, ax_m, data, xe, ye, name)
-    for ax_m in (axes[0, 0], axes[0, 1], axes[1, 0]):
-        ax_m.set_xlabel("pole rate w [deg/s]")
-        ax_m.set_ylabel("pole angle c [deg]")
-    axes[1, 1].set_xlabel("body velocity v [cm/s]")
-    axes[1, 1].set_ylabel("body displacement x [cm]")
     covered = np.count_nonzero(counts) / counts.size
-    fig.suptitle(
-        f"{title}\n{covered:.0%} of {counts.size:,} states visited; "
-        "outer cells also hold everything beyond the binned range"
-    )
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish_maps(fig, axes, f"{covered:.0%} of {counts.size:,} states visited", title, path)
 
 
 def _cells(obs: np.ndarray, bins: tuple[int, ...], obs_range: tuple[float, ...]) -> np.ndarray:
@@ -296,18 +298,9 @@ def network_maps(policy: Any, res: Any, title: str, path: Path, layout: Any = No
     )
     for ax_m, data, xe, ye, name in maps:
         _count_panel(fig, ax_m, data, xe, ye, name, unit="steps")
-    for ax_m in (axes[0, 0], axes[0, 1], axes[1, 0]):
-        ax_m.set_xlabel("pole rate w [deg/s]")
-        ax_m.set_ylabel("pole angle c [deg]")
-    axes[1, 1].set_xlabel("body velocity v [cm/s]")
-    axes[1, 1].set_ylabel("body displacement x [cm]")
     covered = np.count_nonzero(counts) / counts.size
-    fig.suptitle(
-        f"{title}\nthe evaluation visited {covered:.0%} of the table's {counts.size:,} cells; "
-        "outer cells also hold everything beyond the binned range"
-    )
-    fig.tight_layout()
-    return _save(fig, path)
+    visited = f"the evaluation visited {covered:.0%} of the table's {counts.size:,} cells"
+    return _finish_maps(fig, axes, visited, title, path)
 
 
 def robustness(
