@@ -10,7 +10,7 @@ Measured side by side, at ``--num-envs`` (256) of ``--robot`` (model2), one devi
    (SAME_STEP autoreset, ``info["final_obs"]`` built when an episode ends);
 4. ``gymnax_scan``: ``vmap(MjxpendGymnax.step)`` in a jitted ``lax.scan``, as rejax runs it;
 5. one env: ``MjxpendEnv.step`` against native MuJoCo (``mj_step`` and the numpy port of
-   the controller, ``benchmarks/native_peer.NativeEnvs``, one env in this thread).
+   the controller, ``mjxpend.native.NativeEnvs``, one env in this thread).
 
 Paired rounds: each round times one call of ``--steps`` steps of every engine in turn,
 and each ratio is the median of its per-round ratios, so the host's drifting speed is
@@ -35,11 +35,11 @@ import common  # also applies the project's XLA flags before JAX starts
 import jax
 import jax.numpy as jnp
 import numpy as np
-from native_peer import NativeEnvs, PeerConsts
 
 from mjxpend import env as envlib
 from mjxpend.choices import ROBOTS
 from mjxpend.envs import MjxpendEnv, MjxpendGymnax, MjxpendVectorEnv
+from mjxpend.native import NativeConsts, NativeEnvs
 from mjxpend.robot import load_model
 from mjxpend.task import EnvConfig
 from mjxpend.trainer import env_step
@@ -137,7 +137,7 @@ def native_single(robot: str, actions: np.ndarray) -> Callable[[], None]:
     """One timed call: ``len(actions)`` native control steps of one env (``mj_step``)."""
     model = load_model(robot)
     envs = NativeEnvs(
-        model, PeerConsts.from_model(model, EnvConfig(robot=robot)), 1, np.random.default_rng(0),
+        model, NativeConsts.from_model(model, EnvConfig(robot=robot)), 1, np.random.default_rng(0),
         physics="data",
     )  # fmt: skip
     acts = [a[None] for a in actions]  # (1,) each

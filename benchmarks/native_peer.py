@@ -52,10 +52,6 @@ from mjxpend.native import PHYSICS, NativeConsts, NativeEnvs, Transition
 from mjxpend.robot import load_model
 from mjxpend.task import EnvConfig
 
-# The name this module's constants had before they moved to ``mjxpend.native``:
-# ``benchmarks/gym_sps.py`` imports it from here.
-PeerConsts = NativeConsts
-
 
 @functools.cache
 def _grid(bins: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
