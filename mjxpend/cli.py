@@ -99,7 +99,8 @@ PRESET_HELP = (
     "base settings the other flags override: default (a controller that balances; "
     "docs/learning.md) or paper (Table 2's eps/alpha minimums, one-step eq. 5, "
     "500-step episodes, one table, stop when solved) or randomized (--randomize with the "
-    "best model-error recipe; docs/robustness.md) (default: default)"
+    "best model-error recipe; docs/robustness.md) or one-env (the paper's criterion from "
+    "one environment; docs/learning.md, 'One environment') (default: default)"
 )
 
 

@@ -103,6 +103,12 @@ class TrainConfig:
         "docs/learning.md, 'Mirror symmetry')",
         default=True,
     )
+    mirror_acting: bool = _help(
+        "training acts (greedy and exploring) on each cell mirror-averaged too, so what "
+        "one side learned steers the other side's episodes at once (docs/learning.md, "
+        "'One environment')",
+        default=False,
+    )
     fill_visits: int = _help(
         "the policy reads a cell visited fewer than N times in training (all tables, both "
         "actions) as its better-visited neighbours vote, not by its own noisy values "
@@ -279,7 +285,7 @@ def validate(config: TrainConfig) -> TrainConfig:
     return config
 
 
-PRESETS: tuple[str, ...] = ("default", "paper", "randomized")
+PRESETS: tuple[str, ...] = ("default", "paper", "randomized", "one-env")
 # The layout the paper preset's README numbers were measured with (the default until the
 # x bins went from 6 to 8); the paper's own coarse bins never learn here (docs/learning.md).
 PAPER_PRESET_BINS: tuple[int, ...] = (6, 6, 16, 16)
@@ -292,6 +298,12 @@ RANDOMIZED_GAMMA = 0.995
 RANDOMIZED_FILL_VISITS = 1000
 
 
+# --preset one-env: the paper's criterion from one environment in fewer episodes than the
+# paper's (docs/learning.md, "One environment").
+ONE_ENV_BINS: tuple[int, ...] = (4, 4, 8, 8)
+ONE_ENV_TOTAL_STEPS = 400_000
+
+
 def preset_config(name: str) -> TrainConfig:
     """The base config a ``--preset`` names (flags given beside it override its fields).
 
@@ -302,7 +314,9 @@ def preset_config(name: str) -> TrainConfig:
     every transition updates it), the table read as learned (no ``--mirror``).
     ``randomized`` trains under ``--randomize`` with the best model-error recipe
     measured: alpha floor 0.001, 8M transitions, gamma 0.995, ``--fill-visits 1000``,
-    no selection and no ``--mirror``.
+    no selection and no ``--mirror``. ``one-env`` learns from one environment, as the
+    paper did: one table over coarser bins, fast decays to ε 0.01, acting on the
+    mirror-averaged table, stopping once the criterion holds.
     """
     if name == "default":
         return TrainConfig()
@@ -334,5 +348,19 @@ def preset_config(name: str) -> TrainConfig:
             select_every=0,  # the recipe as measured: its last (averaged) table
             # As measured, too: each episode's sensor bias breaks the mirror symmetry.
             mirror=False,
+        )
+    if name == "one-env":
+        return TrainConfig(
+            num_envs=1,
+            tables=1,
+            bins=ONE_ENV_BINS,
+            eps_min=0.01,
+            eps_decay_steps=30_000,
+            alpha_decay_steps=60_000,
+            mirror_acting=True,
+            stop_when_solved=True,
+            total_steps=ONE_ENV_TOTAL_STEPS,
+            chunk_iters=500,  # one env: 500 steps per progress update, not 50
+            select_every=0,  # the run's last (averaged) table, as measured
         )
     raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")

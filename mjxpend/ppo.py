@@ -108,10 +108,12 @@ def hyper_from_config(config: PPOConfig) -> Hyper:
 
 
 def optimizer(config: PPOConfig) -> optax.GradientTransformation:
-    """Global-norm clipping, then Adam."""
-    return optax.chain(
-        optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.learning_rate)
-    )
+    """Global-norm clipping, then Adam (its step size annealed with ``anneal_lr``)."""
+    rate: float | optax.Schedule = config.learning_rate
+    if config.anneal_lr:
+        updates = config.num_chunks * config.update_epochs * config.num_minibatches
+        rate = optax.linear_schedule(config.learning_rate, 0.0, updates)
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(rate))
 
 
 def gae(

@@ -66,6 +66,11 @@ class PPOConfig:
         default=(0.042, 0.12, 0.02, 0.267),
     )
     learning_rate: float = _help("Adam step size", default=2e-3)
+    anneal_lr: bool = _help(
+        "decay the step size linearly to 0 over the run's updates (PureJaxRL's anneal_lr;"
+        " docs/neural.md, 'Annealed step size')",
+        default=True,
+    )
     gamma: float = _help("discount factor", default=0.99)
     gae_lambda: float = _help("GAE lambda", default=0.95)
     clip_eps: float = _help("PPO ratio clip", default=0.2)
@@ -233,11 +238,13 @@ def validate_any(config: TrainConfig | PPOConfig) -> TrainConfig | PPOConfig:
 def ppo_preset(name: str) -> PPOConfig:
     """The base config a ``--preset`` names for ``--algo ppo`` (flags override its fields).
 
-    ``default`` is ``PPOConfig()``; ``randomized`` trains under ``--randomize`` (the
-    model-error study's network; docs/neural.md, "Randomized").
+    ``default`` is ``PPOConfig()``; ``randomized`` trains under ``--randomize`` with a
+    constant step size (the model-error study's network; docs/neural.md, "Randomized").
     """
     if name == "default":
         return PPOConfig()
     if name == "randomized":
-        return PPOConfig(env=EnvConfig(randomize=True))
+        # A constant step size, as the study's network was trained: annealing it moved the
+        # study's counts both ways (docs/neural.md, "Randomized").
+        return PPOConfig(env=EnvConfig(randomize=True), anneal_lr=False)
     raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PPO_PRESETS)}")

@@ -35,6 +35,17 @@ def cell_centres(bins: tuple[int, ...], ranges: tuple[float, ...]) -> np.ndarray
     return np.stack(grid, axis=-1).reshape(-1, len(bins))  # (S, D) SI units
 
 
+def mirrored_rows(q: jax.Array, s: jax.Array, offset: jax.Array, n_states: int) -> jax.Array:
+    """(B, 2) rows ``s`` of the (K * S, 2) ``q`` averaged with their mirror cells', the
+    actions swapped: ``policy.mirror_average``'s rows, read only where the envs are.
+
+    ``s`` is ``offset + c`` for a cell c of the table starting at row ``offset`` (B,);
+    its mirror cell is S - 1 - c of the same table.
+    """
+    mirror = 2 * offset + n_states - 1 - s  # (B,) offset + (S - 1 - c)
+    return (q[s] + q[mirror][:, ::-1]) / 2.0
+
+
 def select_action(key: jax.Array, q_row: jax.Array, epsilon: jax.Array) -> jax.Array:
     """Epsilon-greedy: a uniform random action with probability epsilon, else argmax.
 

@@ -44,6 +44,8 @@ RESUMABLE_FIELDS: frozenset[str] = frozenset(
 # Fields a stored config may lack (written before they existed), and the values that
 # reproduce how those runs read their tables.
 STORED_BEFORE: dict[str, Any] = {"mirror": False}
+# The same for a network's config: its step size was constant before ``anneal_lr``.
+PPO_STORED_BEFORE: dict[str, Any] = {"anneal_lr": False}
 # Fields a stored config may hold although they were deleted (the code last lived at
 # ``RETIRED_AT``; docs/learning.md, "Levers that lost"), with the value under which a run
 # trained exactly as it does today (``ANY``: every value did). Another value is refused.
@@ -147,6 +149,8 @@ def config_from_dict(data: Any) -> RunConfig:
     if isinstance(data, dict):
         data = {k: v for k, v in data.items() if k != ALGO_KEY}
     if algo == "ppo":
+        if isinstance(data, dict):
+            data = {**{k: v for k, v in PPO_STORED_BEFORE.items() if k not in data}, **data}
         try:
             return validate_ppo(_from_dict(PPOConfig, data))
         except (TypeError, ValueError) as err:

@@ -17,7 +17,7 @@ from flax import struct
 
 from mjxpend import env as envlib
 from mjxpend.config import PAPER_EPISODE_STEPS, SOLVED_RETURN, SOLVED_WINDOW, TrainConfig
-from mjxpend.qlearning import discretize, select_action, td_update
+from mjxpend.qlearning import discretize, mirrored_rows, select_action, td_update
 from mjxpend.targets import History, batch_targets
 
 
@@ -294,11 +294,21 @@ def make_train(
         # Host (numpy) params become trace-time constants: the multi-process path needs it.
         return jax.tree.map(jnp.asarray, params)
 
+    def local_offset() -> jax.Array:
+        """First row of each local env's own table (B_local,)."""
+        # A shard's first env opens its first table, so the local offsets are table_offset's.
+        return table_offset[: axis.n_local] if own_tables else axis.local(table_offset)
+
     def batch_cells(obs: jax.Array) -> jax.Array:
         """Row of each env's own table (B_local,) for observations (B_local, 4)."""
-        # A shard's first env opens its first table, so the local offsets are table_offset's.
-        offset = table_offset[: axis.n_local] if own_tables else axis.local(table_offset)
-        return offset + cells(obs)
+        return local_offset() + cells(obs)
+
+    def acting_rows(q: jax.Array, s: jax.Array) -> jax.Array:
+        """(B_local, 2) the values the envs act on at rows ``s``: their own, or with
+        ``mirror_acting`` the mirror-averaged ones the policy reads."""
+        if not config.mirror_acting:
+            return q[s]
+        return mirrored_rows(q, s, local_offset(), config.n_states)
 
     def init(key: jax.Array) -> TrainState:
         k_env, k_train = jax.random.split(key)
@@ -313,7 +323,7 @@ def make_train(
         alpha = alpha_fn(ts.env_steps, hyper)
         s = batch_cells(envlib.policy_obs(ts.env_state))  # (B,) what the policy sees
         actions = jax.vmap(select_action, in_axes=(0, 0, None))(
-            axis.local(jax.random.split(k_act, n_envs)), ts.q[s], eps
+            axis.local(jax.random.split(k_act, n_envs)), acting_rows(ts.q, s), eps
         )  # (B,)
         nxt = env_step(ts.env_state, actions, env_params())
         s_next = batch_cells(envlib.policy_final_obs(nxt))  # (B,) pre-reset next state

@@ -13,7 +13,7 @@ from helpers import MJX_TIMEOUT_S
 from mjxpend import env as envlib
 from mjxpend.config import TrainConfig, preset_config
 from mjxpend.policy import RunArrays, mirror_average, mirror_cells, read_policy, run_policy
-from mjxpend.qlearning import discretize
+from mjxpend.qlearning import discretize, mirrored_rows
 from mjxpend.stored import RESUMABLE_FIELDS, config_diff, config_from_dict, config_to_dict
 
 
@@ -70,6 +70,19 @@ def test_fill_counts_the_mirror_cells_visits() -> None:
     # Without the mirror the unvisited half is rare: it takes its neighbours' vote.
     unmirrored = read_policy(dataclasses.replace(config, mirror=False), q, visits)
     assert (np.argmax(unmirrored[n // 2 :], -1) == 1).any()
+
+
+def test_mirror_acting_reads_the_rows_the_policy_reads() -> None:
+    """--mirror-acting: the rows training acts on are mirror_average's rows, per table."""
+    config = TrainConfig(bins=(4, 2, 6, 6), tables=2)
+    n = config.n_states
+    q = np.asarray(jax.random.normal(jax.random.key(3), (config.table_rows, 2)), np.float32)
+    offset = np.repeat(np.arange(2) * n, 50)  # (B,) 50 envs per table
+    s = offset + np.asarray(jax.random.randint(jax.random.key(4), (100,), 0, n))  # (B,)
+    rows = mirrored_rows(jnp.asarray(q), jnp.asarray(s), jnp.asarray(offset), n)
+    np.testing.assert_allclose(np.asarray(rows), mirror_average(q, n)[s], rtol=1e-6)
+    assert not np.allclose(np.asarray(rows), q[s])
+    assert not TrainConfig().mirror_acting  # the default trains on its own rows
 
 
 def test_stored_configs_before_mirror_read_their_tables_as_learned() -> None:

@@ -24,7 +24,7 @@ from mjxpend import checkpoint, evalcli, export, network, ppo, traincli
 from mjxpend.config import ConfigError, TrainConfig
 from mjxpend.env import EnvConfig
 from mjxpend.policy import mixed_policy, policy_apply, policy_params, run_policy
-from mjxpend.ppoconfig import PPOConfig, algo_of, validate_ppo
+from mjxpend.ppoconfig import PPOConfig, algo_of, ppo_preset, validate_ppo
 from mjxpend.run import run
 from mjxpend.stored import config_diff, config_from_dict, config_to_dict
 
@@ -161,12 +161,40 @@ def test_minibatches_cover_every_step_once() -> None:
         np.testing.assert_array_equal(np.bincount(s // steps, minlength=envs), [steps // m] * envs)
 
 
+def test_annealed_step_size_falls_linearly_to_zero_over_the_run(tmp_path: Path) -> None:
+    """With ``anneal_lr`` (the default) Adam's steps shrink linearly over the run's updates,
+    ending at zero; without it they stay at the learning rate. A constant gradient makes
+    each Adam step its step size, so the updates read the schedule directly."""
+    config = ppo_config(tmp_path, update_epochs=2)
+    updates = config.num_chunks * config.update_epochs * config.num_minibatches  # 4 * 2 * 5
+    assert PPOConfig().anneal_lr and not ppo_preset("randomized").anneal_lr
+
+    def steps(cfg: PPOConfig) -> np.ndarray:
+        opt = ppo.optimizer(cfg)
+        params = jnp.zeros(())
+        state = opt.init(params)
+        out = []
+        for _ in range(updates + 1):
+            step, state = opt.update(jnp.ones(()), state, params)
+            out.append(float(-step))
+        return np.asarray(out)
+
+    lr = config.learning_rate
+    rate = lr * (1.0 - np.arange(updates + 1) / updates)  # the linear schedule, clipped at 0
+    np.testing.assert_allclose(steps(config), np.maximum(rate, 0.0), rtol=1e-3, atol=1e-9)
+    constant = steps(dataclasses.replace(config, anneal_lr=False))
+    np.testing.assert_allclose(constant, lr, rtol=1e-3)
+
+
 def test_config_checks_and_stored_kind(tmp_path: Path) -> None:
     """The network's config is checked like the table's; its JSON says which learner wrote
     it, and a table's JSON without the marker (an old checkpoint) loads as a table's."""
     config = ppo_config(tmp_path)
     data = json.loads(json.dumps(config_to_dict(config)))
     assert data["algo"] == "ppo" and config_from_dict(data) == config
+    # A network stored before anneal_lr existed trained at a constant step size.
+    before = {k: v for k, v in data.items() if k != "anneal_lr"}
+    assert config.anneal_lr and not config_from_dict(before).anneal_lr
     old = {k: v for k, v in config_to_dict(TrainConfig()).items() if k != "algo"}
     assert algo_of(config_from_dict(old)) == "qlearning"
     assert config_diff(TrainConfig(), config) == ["algo"]
