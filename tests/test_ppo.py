@@ -270,14 +270,16 @@ def test_tiny_run_writes_a_network_checkpoint(ppo_run: SimpleNamespace) -> None:
 
 
 def test_resume_is_exact(tmp_path: Path, ppo_run: SimpleNamespace) -> None:
-    """N steps, then --resume to 2N, equals 2N in one go: every array, bit for bit."""
-    n = SMALL * 25 * 2
-    run(ppo_config(tmp_path / "a", total_steps=n), progress=False, final_eval=0)
-    two = run(
-        ppo_config(tmp_path / "a", total_steps=2 * n, resume=True), progress=False, final_eval=0
-    )
-    assert two["env_steps"] == 2 * n and two["episodes"] == ppo_run.summary["episodes"]
-    a, b = _arrays(tmp_path / "a"), _arrays(ppo_run.dir)
+    """A run cut after its first checkpoint and resumed equals the run in one go: every
+    array bit for bit, the optimizer's step count (the annealed step size) included."""
+    cut = tmp_path / "a"
+    shutil.copytree(ppo_run.dir, cut)
+    newest = max((cut / "checkpoints").iterdir(), key=lambda p: int(p.name))
+    shutil.rmtree(newest)  # lost with the interruption: the run resumes from step 50
+    two = run(ppo_config(cut, resume=True), progress=False, final_eval=0)
+    assert two["env_steps"] == ppo_run.summary["env_steps"]
+    assert two["episodes"] == ppo_run.summary["episodes"]
+    a, b = _arrays(cut), _arrays(ppo_run.dir)
     assert a.keys() == b.keys()
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
