@@ -315,7 +315,7 @@ def preset_config(name: str) -> TrainConfig:
     ``randomized`` trains under ``--randomize`` with the best model-error recipe
     measured: alpha floor 0.001, 8M transitions, gamma 0.995, ``--fill-visits 1000``,
     no selection and no ``--mirror``. ``one-env`` learns from one environment, as the
-    paper did: one table over coarser bins, fast decays to ε 0.01, acting on the
+    paper did: one table over coarser bins, fast decays to ε 0.001, acting on the
     mirror-averaged table, stopping once the criterion holds.
     """
     if name == "default":
@@ -354,7 +354,7 @@ def preset_config(name: str) -> TrainConfig:
             num_envs=1,
             tables=1,
             bins=ONE_ENV_BINS,
-            eps_min=0.01,
+            eps_min=0.001,
             eps_decay_steps=30_000,
             alpha_decay_steps=60_000,
             mirror_acting=True,
