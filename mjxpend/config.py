@@ -315,8 +315,8 @@ def preset_config(name: str) -> TrainConfig:
     ``randomized`` trains under ``--randomize`` with the best model-error recipe
     measured: alpha floor 0.001, 8M transitions, gamma 0.995, ``--fill-visits 1000``,
     no selection and no ``--mirror``. ``one-env`` learns from one environment, as the
-    paper did: one table over coarser bins, fast decays to ε 0.001, acting on the
-    mirror-averaged table, stopping once the criterion holds.
+    paper did: one table over coarser bins, ε decaying to 0.001 over 100k transitions and
+    α over 60k, acting on the mirror-averaged table, stopping once the criterion holds.
     """
     if name == "default":
         return TrainConfig()
@@ -355,7 +355,7 @@ def preset_config(name: str) -> TrainConfig:
             tables=1,
             bins=ONE_ENV_BINS,
             eps_min=0.001,
-            eps_decay_steps=30_000,
+            eps_decay_steps=100_000,
             alpha_decay_steps=60_000,
             mirror_acting=True,
             stop_when_solved=True,

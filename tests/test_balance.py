@@ -216,13 +216,13 @@ def test_randomized_preset_fields() -> None:
 
 
 def test_one_env_preset_fields() -> None:
-    """--preset one-env: one env and one table, coarse bins, fast decays to ε 0.001, acting
+    """--preset one-env: one env and one table, coarse bins, decays to ε 0.001, acting
     mirror-averaged, stop when solved; flags still override."""
     one = preset_config("one-env")
     default = TrainConfig()
     assert (one.num_envs, one.tables, one.bins) == (1, 1, (4, 4, 8, 8))
     assert one.n_states < default.n_states  # coarser than the default's layout
-    assert (one.eps_min, one.eps_decay_steps, one.alpha_decay_steps) == (0.001, 30_000, 60_000)
+    assert (one.eps_min, one.eps_decay_steps, one.alpha_decay_steps) == (0.001, 100_000, 60_000)
     assert one.mirror_acting and not default.mirror_acting
     assert one.stop_when_solved and one.select_every == 0
     assert one.env == default.env  # the task itself is the default's
