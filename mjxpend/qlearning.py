@@ -35,14 +35,15 @@ def cell_centres(bins: tuple[int, ...], ranges: tuple[float, ...]) -> np.ndarray
     return np.stack(grid, axis=-1).reshape(-1, len(bins))  # (S, D) SI units
 
 
-def mirrored_rows(q: jax.Array, s: jax.Array, offset: jax.Array, n_states: int) -> jax.Array:
+def mirrored_rows(q: jax.Array, s: jax.Array, n_states: int) -> jax.Array:
     """(B, 2) rows ``s`` of the (K * S, 2) ``q`` averaged with their mirror cells', the
     actions swapped: ``policy.mirror_average``'s rows, read only where the envs are.
 
-    ``s`` is ``offset + c`` for a cell c of the table starting at row ``offset`` (B,);
-    its mirror cell is S - 1 - c of the same table.
+    Row ``s`` is cell c of the table starting at row (s // S) * S; its mirror cell is
+    S - 1 - c of the same table.
     """
-    mirror = 2 * offset + n_states - 1 - s  # (B,) offset + (S - 1 - c)
+    first = (s // n_states) * n_states  # (B,) first row of each row's table
+    mirror = 2 * first + n_states - 1 - s  # (B,) first + (S - 1 - c)
     return (q[s] + q[mirror][:, ::-1]) / 2.0
 
 

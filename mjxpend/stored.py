@@ -41,11 +41,12 @@ RESUMABLE_FIELDS: frozenset[str] = frozenset(
         "mirror",  # read-time only: the trained arrays are the same either way
     }
 )
-# Fields a stored config may lack (written before they existed), and the values that
-# reproduce how those runs read their tables.
-STORED_BEFORE: dict[str, Any] = {"mirror": False}
-# The same for a network's config: its step size was constant before ``anneal_lr``.
-PPO_STORED_BEFORE: dict[str, Any] = {"anneal_lr": False}
+# Fields a stored config of each learner may lack (written before they existed), and the
+# values that reproduce how those runs trained and read their policies.
+STORED_BEFORE: dict[str, dict[str, Any]] = {
+    "qlearning": {"mirror": False},
+    "ppo": {"anneal_lr": False},  # the step size was constant before the flag
+}
 # Fields a stored config may hold although they were deleted (the code last lived at
 # ``RETIRED_AT``; docs/learning.md, "Levers that lost"), with the value under which a run
 # trained exactly as it does today (``ANY``: every value did). Another value is refused.
@@ -139,7 +140,7 @@ def _from_dict(cls: type, data: Any, prefix: str = "") -> Any:
 def config_from_dict(data: Any) -> RunConfig:
     """Rebuild and validate a config from its JSON form; unknown/ill-typed fields fail.
 
-    Its ``algo`` picks the class (none: a table's ``TrainConfig``). A field of
+    Its ``algo`` picks the class (none: a table's ``TrainConfig``). A field of its learner's
     ``STORED_BEFORE`` the JSON lacks takes its value there, not the default; a deleted
     field (``RETIRED_FIELDS``) is dropped where its value is today's behaviour.
     """
@@ -148,15 +149,13 @@ def config_from_dict(data: Any) -> RunConfig:
         raise ConfigError(f"the stored config's algo {algo!r} is none of {', '.join(ALGOS)}")
     if isinstance(data, dict):
         data = {k: v for k, v in data.items() if k != ALGO_KEY}
+        data = {**{k: v for k, v in STORED_BEFORE[algo].items() if k not in data}, **data}
     if algo == "ppo":
-        if isinstance(data, dict):
-            data = {**{k: v for k, v in PPO_STORED_BEFORE.items() if k not in data}, **data}
         try:
             return validate_ppo(_from_dict(PPOConfig, data))
         except (TypeError, ValueError) as err:
             raise ConfigError(str(err)) from None
     if isinstance(data, dict):
-        data = {**{k: v for k, v in STORED_BEFORE.items() if k not in data}, **data}
         data = drop_retired(data, RETIRED_FIELDS)
         if isinstance(data.get("env"), dict):
             data["env"] = drop_retired(data["env"], RETIRED_ENV_FIELDS, prefix="env.")

@@ -294,21 +294,18 @@ def make_train(
         # Host (numpy) params become trace-time constants: the multi-process path needs it.
         return jax.tree.map(jnp.asarray, params)
 
-    def local_offset() -> jax.Array:
-        """First row of each local env's own table (B_local,)."""
-        # A shard's first env opens its first table, so the local offsets are table_offset's.
-        return table_offset[: axis.n_local] if own_tables else axis.local(table_offset)
-
     def batch_cells(obs: jax.Array) -> jax.Array:
         """Row of each env's own table (B_local,) for observations (B_local, 4)."""
-        return local_offset() + cells(obs)
+        # A shard's first env opens its first table, so the local offsets are table_offset's.
+        offset = table_offset[: axis.n_local] if own_tables else axis.local(table_offset)
+        return offset + cells(obs)
 
     def acting_rows(q: jax.Array, s: jax.Array) -> jax.Array:
         """(B_local, 2) the values the envs act on at rows ``s``: their own, or with
         ``mirror_acting`` the mirror-averaged ones the policy reads."""
         if not config.mirror_acting:
             return q[s]
-        return mirrored_rows(q, s, local_offset(), config.n_states)
+        return mirrored_rows(q, s, config.n_states)
 
     def init(key: jax.Array) -> TrainState:
         k_env, k_train = jax.random.split(key)

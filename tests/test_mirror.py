@@ -79,7 +79,7 @@ def test_mirror_acting_reads_the_rows_the_policy_reads() -> None:
     q = np.asarray(jax.random.normal(jax.random.key(3), (config.table_rows, 2)), np.float32)
     offset = np.repeat(np.arange(2) * n, 50)  # (B,) 50 envs per table
     s = offset + np.asarray(jax.random.randint(jax.random.key(4), (100,), 0, n))  # (B,)
-    rows = mirrored_rows(jnp.asarray(q), jnp.asarray(s), jnp.asarray(offset), n)
+    rows = mirrored_rows(jnp.asarray(q), jnp.asarray(s), n)
     np.testing.assert_allclose(np.asarray(rows), mirror_average(q, n)[s], rtol=1e-6)
     assert not np.allclose(np.asarray(rows), q[s])
     assert not TrainConfig().mirror_acting  # the default trains on its own rows

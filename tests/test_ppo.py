@@ -166,7 +166,8 @@ def test_annealed_step_size_falls_linearly_to_zero_over_the_run(tmp_path: Path) 
     ending at zero; without it they stay at the learning rate. A constant gradient makes
     each Adam step its step size, so the updates read the schedule directly."""
     config = ppo_config(tmp_path, update_epochs=2)
-    updates = config.num_chunks * config.update_epochs * config.num_minibatches  # 4 * 2 * 5
+    updates = 4 * 2 * 5  # the run's chunks x epochs x minibatches
+    assert (config.num_chunks, config.update_epochs, config.num_minibatches) == (4, 2, 5)
     assert PPOConfig().anneal_lr and not ppo_preset("randomized").anneal_lr
 
     def steps(cfg: PPOConfig) -> np.ndarray:
