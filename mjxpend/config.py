@@ -86,16 +86,6 @@ class TrainConfig:
     bins: tuple[int, ...] = _help(
         "bins per observation dimension x,v,c,w (docs/learning.md)", default=(8, 6, 16, 16)
     )
-    coarse_steps: int = _help(
-        "for the first N transitions the tables learn and act on the coarser --coarse-bins "
-        "grid (every fine cell holds its block's value), then each fine "
-        "cell refines alone from there (0 = off; docs/learning.md)",
-        default=0,
-    )
-    coarse_bins: tuple[int, ...] = _help(
-        "bins per dimension of the --coarse-steps grid, each a divisor of --bins'",
-        default=(4, 3, 8, 8),
-    )
     obs_range: tuple[float, ...] = _help(
         "half-width of the binned range per dimension, SI units (m, m/s, rad, rad/s)",
         default=(0.042, 0.12, 0.02, 0.267),
@@ -198,13 +188,6 @@ class TrainConfig:
         return max(1, math.ceil(self.total_steps / (self.num_envs * self.chunk_iters)))
 
 
-def nests(bins: tuple[int, ...], coarse: tuple[int, ...]) -> bool:
-    """Whether every coarse bin count divides its dimension's fine one (blocks of cells)."""
-    return len(coarse) == len(bins) and all(
-        c > 0 and b % c == 0 for b, c in zip(bins, coarse, strict=True)
-    )
-
-
 def _run_checks(config: TrainConfig) -> list[tuple[bool, str]]:
     """(ok, message) checks of the batch, the budget, the devices and the checkpoints."""
     return [
@@ -241,12 +224,6 @@ def _learner_checks(config: TrainConfig) -> list[tuple[bool, str]]:
         ),
         (len(config.bins) == 4, f"--bins needs 4 values (x,v,c,w), got {len(config.bins)}"),
         (all(b > 0 for b in config.bins), f"--bins must all be positive, got {config.bins}"),
-        (config.coarse_steps >= 0, f"--coarse-steps must be >= 0, got {config.coarse_steps}"),
-        (
-            config.coarse_steps == 0 or nests(config.bins, config.coarse_bins),
-            f"--coarse-bins {','.join(map(str, config.coarse_bins))} must give each of the "
-            f"{len(config.bins)} dimensions a divisor of --bins {','.join(map(str, config.bins))}",
-        ),
         (len(config.obs_range) == 4, "--obs-range needs 4 values (x,v,c,w)"),
         (
             all(math.isfinite(r) and r > 0 for r in config.obs_range),

@@ -47,35 +47,6 @@ def mirrored_rows(q: jax.Array, s: jax.Array, n_states: int) -> jax.Array:
     return (q[s] + q[mirror][:, ::-1]) / 2.0
 
 
-def coarse_rows(s: jax.Array, bins: tuple[int, ...], coarse: tuple[int, ...]) -> jax.Array:
-    """(B,) the row of the coarse grid's cell that holds row ``s`` of a (K * S, 2) table.
-
-    ``coarse[d]`` divides ``bins[d]``: fine cell index i lies in coarse cell
-    i // (bins[d] / coarse[d]) per dimension, and the coarse tables stack like the fine.
-    """
-    n_fine, n_coarse = math.prod(bins), math.prod(coarse)
-    table, cell = s // n_fine, s % n_fine  # (B,) each
-    factor = np.asarray(bins) // np.asarray(coarse)  # (D,)
-    idx = jnp.stack(jnp.unravel_index(cell, bins))  # (D, B) fine bin per dimension
-    block = idx // jnp.asarray(factor)[:, None]  # (D, B) coarse bin per dimension
-    return table * n_coarse + jnp.ravel_multi_index(tuple(block), coarse, mode="clip")
-
-
-def block_sum(a: jax.Array, bins: tuple[int, ...], coarse: tuple[int, ...]) -> jax.Array:
-    """(K * S_coarse, A) the sums of a (K * S, A) table over each coarse cell's block."""
-    split = [n for b, c in zip(bins, coarse, strict=True) for n in (c, b // c)]
-    grid = a.reshape(-1, *split, a.shape[-1])  # (K, c0, f0, c1, f1, ..., A)
-    return grid.sum(axis=tuple(range(2, 2 * len(bins) + 1, 2))).reshape(-1, a.shape[-1])
-
-
-def refine(a: jax.Array, bins: tuple[int, ...], coarse: tuple[int, ...]) -> jax.Array:
-    """(K * S, A) every fine cell set to its coarse cell's value, ``block_sum``'s blocks."""
-    grid = a.reshape(-1, *coarse, a.shape[-1])  # (K, *coarse, A)
-    for d, (b, c) in enumerate(zip(bins, coarse, strict=True)):
-        grid = jnp.repeat(grid, b // c, axis=d + 1)
-    return grid.reshape(-1, a.shape[-1])  # (K * S, A)
-
-
 def select_action(key: jax.Array, q_row: jax.Array, epsilon: jax.Array) -> jax.Array:
     """Epsilon-greedy: a uniform random action with probability epsilon, else argmax.
 

@@ -8,7 +8,6 @@ scatter update to the Q-tables. ``Trainer.chunk`` is a jitted ``lax.scan`` over
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 
 import jax
@@ -18,16 +17,8 @@ from flax import struct
 
 from mjxpend import env as envlib
 from mjxpend.config import PAPER_EPISODE_STEPS, SOLVED_RETURN, SOLVED_WINDOW, TrainConfig
-from mjxpend.qlearning import (
-    block_sum,
-    coarse_rows,
-    discretize,
-    mirrored_rows,
-    refine,
-    select_action,
-    td_update,
-)
-from mjxpend.targets import History, Targets, batch_targets
+from mjxpend.qlearning import discretize, mirrored_rows, select_action, td_update
+from mjxpend.targets import History, batch_targets
 
 
 @struct.dataclass
@@ -316,50 +307,6 @@ def make_train(
             return q[s]
         return mirrored_rows(q, s, config.n_states)
 
-    def fine_update(
-        q: jax.Array, visits: jax.Array, batch: Targets, alpha: jax.Array
-    ) -> tuple[jax.Array, jax.Array]:
-        """(Q, visits) after the batch's scatter update, each cell on its own."""
-        q, count = td_update(
-            q,
-            batch.state,
-            batch.action,
-            batch.target,
-            alpha,
-            mask=batch.keep,
-            visits=visits if config.count_alpha else None,
-        )
-        return q, visits + count
-
-    def coarse_update(
-        q: jax.Array, visits: jax.Array, batch: Targets, alpha: jax.Array
-    ) -> tuple[jax.Array, jax.Array]:
-        """(Q, visits) after the batch's update on the coarse grid, spread to its blocks."""
-        coarse = tuple(config.coarse_bins)
-        size = math.prod(bins) // math.prod(coarse)  # fine cells per block
-        qc = block_sum(q, bins, coarse) / size  # (K * S_c, 2) the blocks' uniform values
-        vc = block_sum(visits, bins, coarse)  # (K * S_c, 2) every sample a block learned
-        qc, _ = td_update(
-            qc,
-            coarse_rows(batch.state, bins, coarse),
-            batch.action,
-            batch.target,
-            alpha,
-            mask=batch.keep,
-            visits=vc if config.count_alpha else None,
-        )
-        # Each fine cell keeps its own count: once refining, its rate is its own samples'.
-        count = jnp.zeros_like(visits).at[batch.state, batch.action].add(batch.keep)
-        return refine(qc, bins, coarse), visits + count
-
-    def learn(
-        q: jax.Array, visits: jax.Array, batch: Targets, alpha: jax.Array, on_coarse: jax.Array
-    ) -> tuple[jax.Array, jax.Array]:
-        """(Q, visits) after learning the batch: on the coarse grid while ``on_coarse``."""
-        if not config.coarse_steps:
-            return fine_update(q, visits, batch, alpha)
-        return jax.lax.cond(on_coarse, coarse_update, fine_update, q, visits, batch, alpha)
-
     def init(key: jax.Array) -> TrainState:
         k_env, k_train = jax.random.split(key)
         env_state = jax.vmap(envlib.reset, in_axes=(0, None))(
@@ -382,13 +329,21 @@ def make_train(
         )
         if shared_tables:  # every shard learns the whole batch into its copy of the tables
             batch = jax.tree.map(axis.gather_batch, batch)  # (B,) in global env order
-        q, visits = learn(ts.q, ts.visits, batch, alpha, ts.env_steps < config.coarse_steps)
+        q, count = td_update(
+            ts.q,
+            batch.state,
+            batch.action,
+            batch.target,
+            alpha,
+            mask=batch.keep,
+            visits=ts.visits if config.count_alpha else None,
+        )
         done = nxt.terminated | nxt.truncated  # (B,)
         returns = criterion_return(nxt.episode_length, nxt.terminated, PAPER_EPISODE_STEPS)
         returns = jnp.where(done, returns, 0.0)  # (B,)
         ts = ts.replace(
             q=q,
-            visits=visits,
+            visits=ts.visits + count,
             env_state=nxt,
             key=key,
             iteration=ts.iteration + 1,
