@@ -207,14 +207,16 @@ def summarize(out: Path) -> int:
     path = out / "robustness.json"
     data = json.loads(path.read_text())
     for robot in data:
-        data[robot]["targets"] = targets(data[robot])
-        t = data[robot]["targets"]
-        print(f"{robot}: LQR >= 0.9 at {t['lqr_holds_points']} points, randomized >= 0.9 at "
-              f"{t['randomized_also_holds']}; LQR < 0.9 at {t['lqr_below_0.9_points']}, "
-              f"randomized beats it at {t['randomized_beats_lqr']}")  # fmt: skip
+        played = data[robot]["controllers"]
+        if "qlearning_randomized" in played:  # a study of the network alone has no table
+            data[robot]["targets"] = targets(data[robot])
+            t = data[robot]["targets"]
+            print(f"{robot}: LQR >= 0.9 at {t['lqr_holds_points']} points, randomized >= 0.9 "
+                  f"at {t['randomized_also_holds']}; LQR < 0.9 at {t['lqr_below_0.9_points']}, "
+                  f"randomized beats it at {t['randomized_beats_lqr']}")  # fmt: skip
         # The network's targets (issue 36): beaten means by BEAT_MARGIN; the table beside it.
         for name in ("qlearning_randomized", "network_randomized"):
-            if name not in data[robot]["controllers"]:
+            if name not in played:
                 continue
             data[robot][f"targets_{name}_margin"] = t = targets(data[robot], name, BEAT_MARGIN)
             print(f"{robot} {name}: held {t['randomized_also_holds']} of {t['lqr_holds_points']}"
@@ -287,8 +289,10 @@ def main(argv: list[str] | None = None) -> int:
     cfg = tables[0] if tables else TrainConfig(env=envlib.EnvConfig(robot=ns.robot))
     model = load_model(ns.robot)
     steps = horizon_steps(ns.seconds, model.opt.timestep * cfg.env.substeps)
-    # Centred starts for every controller, whatever start range a table trained on.
-    env = dataclasses.replace(cfg.env, max_steps=steps, randomize=False)
+    # Centred starts for every controller, whatever start range a table trained on; the
+    # past steps a network reads (--obs-history: the tables and LQRs read the observation).
+    history = max((t["config"].env.obs_history for t in learned.values()), default=0)
+    env = dataclasses.replace(cfg.env, max_steps=steps, randomize=False, obs_history=history)
     cfg = dataclasses.replace(cfg, env=env)
     params = envlib.make_params(env)
     geom = read_geometry(model)

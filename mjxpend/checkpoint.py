@@ -325,7 +325,7 @@ def check_arrays(config: RunConfig, flat: dict[str, np.ndarray], step: int) -> N
 
 def check_network_arrays(config: PPOConfig, flat: dict[str, np.ndarray], step: int) -> None:
     """The actors a network run plays must have the shapes of its ``--hidden`` and be finite."""
-    shapes = network.actor_shapes(config.hidden)
+    shapes = network.actor_shapes(config.hidden, config.actor_inputs)
     for field in ("actor", "best_actor"):
         for path, like in jax.tree_util.tree_flatten_with_path(shapes)[0]:
             name = f"{field}_{_name(path)}"  # as flatten_state names the state's leaf

@@ -234,6 +234,11 @@ def _learner_checks(config: TrainConfig) -> list[tuple[bool, str]]:
             f"--average-chunks must be >= 0, got {config.average_chunks}",
         ),
         (config.fill_visits >= 0, f"--fill-visits must be >= 0, got {config.fill_visits}"),
+        (
+            config.env.obs_history == 0,
+            f"--obs-history {config.env.obs_history} is for --algo ppo: a table's cells "
+            "are the observation (x, v, c, w) alone",
+        ),
     ]
     for name in ("eps_min", "alpha_min"):
         v = getattr(config, name)

@@ -46,6 +46,8 @@ from mjxpend.randomize import Randomized, Ranges
 from mjxpend.robot import RobotGeometry, load_model, read_geometry
 from mjxpend.task import EnvConfig
 
+OBS_DIM = 4  # (x, v, c, w)
+
 
 @struct.dataclass
 class EnvParams:
@@ -72,6 +74,8 @@ class EnvParams:
     pole_dof: int = struct.field(pytree_node=False)
     # Randomized physics: where each reset draws its episode from; None: the nominal robot.
     randomize: Ranges | None = None
+    # Past steps the policy reads beside the observation (``EnvConfig.obs_history``).
+    history: int = struct.field(pytree_node=False, default=0)
 
     @property
     def control_dt(self) -> jax.Array:
@@ -96,6 +100,10 @@ class State:
     episode_length: jax.Array  # () int32 length of the episode that just ended, else 0
     key: jax.Array  # PRNG key for the next auto-reset
     rand: Randomized | None = None  # this episode's physics draw and sensing (randomize)
+    # ``history`` > 0: the last H steps' (observation seen (4,), action as -1 / +1), oldest
+    # first, of the current episode (zeros before its start), and of the pre-reset one.
+    past: jax.Array | None = None  # (H, 5)
+    final_past: jax.Array | None = None  # (H, 5)
 
 
 # Native settling before the start pose is taken [s]: the robot sags during its first
@@ -154,6 +162,7 @@ def make_params(
         pole_qpos=geom.pole_qpos_adr,
         pole_dof=geom.pole_dof_adr,
         randomize=rand,
+        history=config.obs_history,
     )
 
 
@@ -177,14 +186,37 @@ def episode_params(state: State, params: EnvParams) -> EnvParams:
     return with_physics(params, state.rand.physics, params.randomize.bodies)
 
 
-def policy_obs(state: State) -> jax.Array:
-    """What the policy sees (4,): the sensed observation, or the true one when nominal."""
+def seen_obs(state: State) -> jax.Array:
+    """The observation the policy sees now (4,): sensed, or the true one when nominal."""
     return state.obs if state.rand is None else state.rand.obs
 
 
+def with_past(seen: jax.Array, past: jax.Array | None) -> jax.Array:
+    """The policy's input (..., 4 + 5H): ``seen`` (..., 4), then the past steps (..., H, 5)
+    flattened (batched states too)."""
+    if past is None:
+        return seen
+    return jnp.concatenate([seen, past.reshape(*past.shape[:-2], -1)], axis=-1)
+
+
+def policy_obs(state: State) -> jax.Array:
+    """What the policy reads (4 + 5H,): ``seen_obs``, then its past steps (``history``)."""
+    return with_past(seen_obs(state), state.past)
+
+
 def policy_final_obs(state: State) -> jax.Array:
-    """What the policy saw of the pre-reset state (4,) (``final_obs`` when nominal)."""
-    return state.final_obs if state.rand is None else state.rand.final_obs
+    """What the policy read of the pre-reset state (``policy_obs`` of it)."""
+    seen = state.final_obs if state.rand is None else state.rand.final_obs
+    return with_past(seen, state.final_past)
+
+
+def push_past(state: State, action: jax.Array) -> jax.Array | None:
+    """The past steps (H, 5) after acting ``action`` on ``seen_obs(state)``, oldest dropped."""
+    if state.past is None:
+        return None
+    move = 2.0 * action.astype(jnp.float32) - 1.0  # () backward -1, forward +1
+    now = jnp.concatenate([seen_obs(state), move[None]])  # (5,)
+    return jnp.concatenate([state.past[1:], now[None]])  # (H, 5), one env's
 
 
 def _torso_pitch(quat: jax.Array) -> jax.Array:
@@ -233,6 +265,7 @@ def reset(key: jax.Array, params: EnvParams) -> State:
         k_next, k_rand = jax.random.split(k_next)
         rand = randomize.start(k_rand, params.randomize, obs)
     false = jnp.array(False)
+    past = jnp.zeros((params.history, OBS_DIM + 1), jnp.float32) if params.history else None
     return State(
         data=data,
         obs=obs,
@@ -247,6 +280,8 @@ def reset(key: jax.Array, params: EnvParams) -> State:
         episode_length=jnp.zeros((), jnp.int32),
         key=k_next,
         rand=rand,
+        past=past,
+        final_past=past,
     )
 
 
@@ -298,6 +333,7 @@ def physics_step(state: State, action: jax.Array, params: EnvParams) -> State:
     controller after the episode's delay, and ``rand.obs`` is the sensed observation.
     """
     rand = state.rand
+    past = push_past(state, action)  # what the policy saw and chose, before any delay
     params = episode_params(state, params)
     if rand is not None:
         action, pending = randomize.delay(rand.pending, action, rand.physics.delay)
@@ -335,6 +371,8 @@ def physics_step(state: State, action: jax.Array, params: EnvParams) -> State:
         t=t,
         episode_length=jnp.where(terminated | truncated, t, 0),
         rand=rand,
+        past=past,
+        final_past=past,
     )
 
 
@@ -360,4 +398,5 @@ def step(state: State, action: jax.Array, params: EnvParams) -> State:
         t=pick(fresh.t, nxt.t),
         key=key,
         rand=rand,
+        past=None if nxt.past is None else pick(fresh.past, nxt.past),
     )

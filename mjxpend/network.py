@@ -54,29 +54,37 @@ def critic(hidden: Sequence[int]) -> MLP:
 
 
 def scaled(obs: jax.Array, obs_scale: Sequence[float]) -> jax.Array:
-    """The network's input: the observation (..., 4) over its fixed scales, about [-1, 1]."""
+    """The network's input: the policy's input (..., F) over its fixed scales (F,), ~[-1, 1]."""
     return obs / jnp.asarray(obs_scale, jnp.float32)
 
 
 @dataclasses.dataclass(frozen=True)
 class NetworkApply:
-    """Greedy action of the actor network: ``(actor params, obs (4,)) -> argmax logits``."""
+    """Greedy action of the actor network: ``(actor params, obs (F,)) -> argmax logits``.
+
+    ``obs_scale`` has one scale per input: F = 4, or 4 + 5H with ``--obs-history H``.
+    """
 
     hidden: tuple[int, ...]
     obs_scale: tuple[float, ...]
 
+    @property
+    def history(self) -> int:
+        """Past steps the network reads beside the observation."""
+        return (len(self.obs_scale) - OBS_DIM) // (OBS_DIM + 1)
+
     def logits(self, params: Any, obs: jax.Array) -> jax.Array:
-        """Action logits (..., 2) of observations (..., 4)."""
+        """Action logits (..., 2) of the policy's inputs (..., F)."""
         return actor(self.hidden).apply(params, scaled(obs, self.obs_scale))
 
     def __call__(self, params: Any, obs: jax.Array) -> jax.Array:
-        """Action (int32) for one observation (4,): the more likely one (ties: backward)."""
+        """Action (int32) for one input (F,): the more likely one (ties: backward)."""
         return jnp.argmax(self.logits(params, obs), axis=-1).astype(jnp.int32)
 
 
-def init_actor(hidden: Sequence[int], key: jax.Array) -> Any:
-    """Fresh actor params."""
-    return actor(hidden).init(key, jnp.zeros((OBS_DIM,), jnp.float32))
+def init_actor(hidden: Sequence[int], key: jax.Array, inputs: int = OBS_DIM) -> Any:
+    """Fresh actor params for ``inputs`` features (4, or 4 + 5H with a history)."""
+    return actor(hidden).init(key, jnp.zeros((inputs,), jnp.float32))
 
 
 def init_critic(hidden: Sequence[int], key: jax.Array, inputs: int = OBS_DIM) -> Any:
@@ -84,9 +92,9 @@ def init_critic(hidden: Sequence[int], key: jax.Array, inputs: int = OBS_DIM) ->
     return critic(hidden).init(key, jnp.zeros((inputs,), jnp.float32))
 
 
-def actor_shapes(hidden: Sequence[int]) -> Any:
+def actor_shapes(hidden: Sequence[int], inputs: int = OBS_DIM) -> Any:
     """Shapes and dtypes of the actor's params (``jax.ShapeDtypeStruct`` leaves)."""
-    return jax.eval_shape(lambda k: init_actor(hidden, k), jax.random.key(0))
+    return jax.eval_shape(lambda k: init_actor(hidden, k, inputs), jax.random.key(0))
 
 
 def param_count(params: Any) -> int:
@@ -115,9 +123,9 @@ def critic_input(
     with ``--privileged-critic`` under ``--randomize`` the episode's draw ``rand.physics``
     (log factors, noise and bias over the default maxima, the delay) and its ``pending``
     actions: what makes a delayed, mis-sensed episode's state Markov for the value."""
-    seen = scaled(obs, config.obs_range)  # (..., 4)
     if not (config.privileged_critic and rand is not None):
-        return seen
+        return scaled(obs, config.input_scale)  # (..., F) what the actor reads
+    seen = scaled(obs, config.obs_range)  # (..., 4) the true observation
     p = rand.physics
     factors = jnp.stack(
         [p.pole_mass, p.pole_length, p.torso_mass, p.friction, p.gain, p.joint_speed], -1

@@ -267,9 +267,15 @@ def network_maps(policy: Any, res: Any, title: str, path: Path, layout: Any = No
         cc, ww = np.meshgrid(c, w, indexing="ij")  # (nc, nw)
         return np.stack([np.full_like(cc, x0), np.full_like(cc, v0), cc, ww], axis=-1)
 
-    grid = jnp.asarray(slice_obs(shape[2], shape[3]), jnp.float32)  # (C, W, 4)
+    def steady(obs: np.ndarray) -> np.ndarray:
+        # With --obs-history the network also reads its past steps: here the same state
+        # seen H times, the actions between backward and forward (0).
+        past = np.concatenate([obs, np.zeros_like(obs[..., :1])], axis=-1)  # (..., 5)
+        return np.concatenate([obs, *([past] * apply.history)], axis=-1)  # (..., 4 + 5H)
+
+    grid = jnp.asarray(steady(slice_obs(shape[2], shape[3])), jnp.float32)  # (C, W, F)
     action = np.asarray(jax.vmap(jax.vmap(lambda o: apply(params, o)))(grid)).astype(float)
-    fine = jnp.asarray(slice_obs(8 * shape[2], 8 * shape[3]), jnp.float32)  # (8C, 8W, 4)
+    fine = jnp.asarray(steady(slice_obs(8 * shape[2], 8 * shape[3])), jnp.float32)  # (8C, 8W, F)
     logits = np.asarray(jax.vmap(jax.vmap(lambda o: apply.logits(params, o)))(fine))
     margin = logits[..., 1] - logits[..., 0]  # (8C, 8W) forward minus backward
     cells = _cells(visited, shape, obs_range)  # (N, 4)

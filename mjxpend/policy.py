@@ -82,7 +82,7 @@ def table_apply(config: TrainConfig) -> TableApply:
 
 def network_apply(config: PPOConfig) -> network.NetworkApply:
     """The greedy apply of ``config``'s actor network."""
-    return network.NetworkApply(tuple(config.hidden), tuple(float(r) for r in config.obs_range))
+    return network.NetworkApply(tuple(config.hidden), config.input_scale)
 
 
 def policy_apply(config: TrainConfig | PPOConfig) -> PolicyApply:
@@ -93,7 +93,7 @@ def policy_apply(config: TrainConfig | PPOConfig) -> PolicyApply:
 def policy_shapes(config: TrainConfig | PPOConfig) -> Any:
     """Shapes of the params ``policy_apply(config)`` takes (``jax.ShapeDtypeStruct`` leaves)."""
     if is_network(config):
-        return network.actor_shapes(config.hidden)
+        return network.actor_shapes(config.hidden, config.actor_inputs)
     return jax.ShapeDtypeStruct((config.table_rows, 2), jnp.float32)  # (K * S, 2)
 
 
@@ -150,7 +150,7 @@ class NetworkArrays:
         if isinstance(arrays, Mapping):
             from mjxpend.checkpoint import unflatten_state  # orbax: only for a checkpoint
 
-            shapes = network.actor_shapes(config.hidden)
+            shapes = network.actor_shapes(config.hidden, config.actor_inputs)
             nets = unflatten_state(arrays, {"actor": shapes, "best_actor": shapes})
             get = lambda n: nets[n] if n in nets else arrays[n]  # noqa: E731
         else:

@@ -183,7 +183,7 @@ def critic_value(params: Any, apply: network.NetworkApply, features: jax.Array) 
 def fresh_state(config: PPOConfig, env_state: envlib.State, key: jax.Array) -> TrainState:
     """A state before any training: fresh networks and Adam, counters at zero."""
     k_actor, k_critic, k_train = jax.random.split(key, 3)
-    actor = network.init_actor(config.hidden, k_actor)
+    actor = network.init_actor(config.hidden, k_actor, config.actor_inputs)
     critic = network.init_critic(config.hidden, k_critic, config.critic_inputs)
     return TrainState(
         actor=actor,
@@ -239,7 +239,7 @@ def act(setup: Setup, ts: TrainState, carry: tuple, _: None) -> tuple[tuple, tup
     config, apply = setup.config, setup.apply
     env_state, key = carry
     key, k_act = jax.random.split(key)
-    obs = envlib.policy_obs(env_state)  # (B, 4) what the policy sees
+    obs = envlib.policy_obs(env_state)  # (B, F) what the policy reads
     rand = env_state.rand if config.privileged_critic else None
     seen = network.critic_input(
         config, env_state.obs if config.privileged_critic else obs, rand,
@@ -365,7 +365,7 @@ def make_train(
         config=config,
         params=params,
         axis=ShardAxis(axis_name, n_envs, n_envs // num_shards),
-        apply=network.NetworkApply(tuple(config.hidden), tuple(config.obs_range)),
+        apply=network.NetworkApply(tuple(config.hidden), config.input_scale),
         tx=optimizer(config),
     )
     return Trainer(

@@ -30,6 +30,12 @@ ALGOS: tuple[str, ...] = ("qlearning", "ppo")
 MAX_HIDDEN = 4096
 MAX_LAYERS = 8
 PPO_PRESETS: tuple[str, ...] = ("default", "randomized")
+# --algo ppo --preset randomized: what the network trains on and reads (docs/neural.md,
+# "Observation history"): noise 4x the default's largest, the study's 3-step delay, and
+# the past 4 steps that let a memoryless sensor reading be filtered and a delay be seen.
+RANDOMIZED_NOISE: tuple[float, ...] = (0.002, 0.02, 0.004, 0.04)
+RANDOMIZED_MAX_DELAY = 3
+RANDOMIZED_HISTORY = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,13 +134,25 @@ class PPOConfig:
         return max(1, math.ceil(self.total_steps / (self.num_envs * self.chunk_iters)))
 
     @property
+    def actor_inputs(self) -> int:
+        """Features the actor reads: the observation (4), and 5 per ``--obs-history`` step."""
+        return 4 + 5 * self.env.obs_history
+
+    @property
+    def input_scale(self) -> tuple[float, ...]:
+        """The actor's fixed input scales (F,): --obs-range, then per past step --obs-range
+        again and 1 for its action (-1 / +1)."""
+        obs = tuple(float(r) for r in self.obs_range)
+        return obs + (*obs, 1.0) * self.env.obs_history
+
+    @property
     def critic_inputs(self) -> int:
-        """Features the critic reads: the observation (4), and with ``privileged_critic``
-        under ``--randomize`` 6 log factors, noise (4), bias (4), the delay and the
-        ``--rand-max-delay`` pending actions."""
+        """Features the critic reads: the actor's, or with ``privileged_critic`` under
+        ``--randomize`` the true observation (4), 6 log factors, noise (4), bias (4), the
+        delay and the ``--rand-max-delay`` pending actions."""
         if self.privileged_critic and self.env.randomize:
             return 4 + 6 + 4 + 4 + 1 + self.env.rand_max_delay
-        return 4
+        return self.actor_inputs
 
     @property
     def minibatch_steps(self) -> int:
@@ -238,13 +256,21 @@ def validate_any(config: TrainConfig | PPOConfig) -> TrainConfig | PPOConfig:
 def ppo_preset(name: str) -> PPOConfig:
     """The base config a ``--preset`` names for ``--algo ppo`` (flags override its fields).
 
-    ``default`` is ``PPOConfig()``; ``randomized`` trains under ``--randomize`` with a
-    constant step size (the model-error study's network; docs/neural.md, "Randomized").
+    ``default`` is ``PPOConfig()``; ``randomized`` trains under ``--randomize`` with
+    sensor noise up to 4x the default ranges and delays up to 3 steps, the policy reading
+    its last 4 steps (``--obs-history``), at a constant step size: the model-error study's
+    network (docs/neural.md, "Observation history").
     """
     if name == "default":
         return PPOConfig()
     if name == "randomized":
+        env = EnvConfig(
+            randomize=True,
+            rand_noise=RANDOMIZED_NOISE,
+            rand_max_delay=RANDOMIZED_MAX_DELAY,
+            obs_history=RANDOMIZED_HISTORY,
+        )
         # A constant step size, as the study's network was trained: annealing it moved the
-        # study's counts both ways (docs/neural.md, "Randomized").
-        return PPOConfig(env=EnvConfig(randomize=True), anneal_lr=False)
+        # study's counts both ways (docs/neural.md, "Levers measured").
+        return PPOConfig(env=env, anneal_lr=False)
     raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PPO_PRESETS)}")

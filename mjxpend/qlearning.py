@@ -171,6 +171,7 @@ def greedy_policy(
     tables = q.reshape(-1, math.prod(bins), q.shape[-1])  # (K, S, 2)
 
     def policy(obs: jax.Array) -> jax.Array:
-        return vote(tables[:, discretize(obs, bins, ranges)])
+        # A policy input with --obs-history (4 + 5H,) starts with the observation.
+        return vote(tables[:, discretize(obs[: len(bins)], bins, ranges)])
 
     return policy

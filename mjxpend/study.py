@@ -74,10 +74,11 @@ class StudyPolicy:
     inner: MixedPolicy | LearnedOrLqr
 
     def __call__(self, pp: tuple[PolicyParams, Informed], obs: jax.Array) -> jax.Array:
-        """Action (int32) for one sensed observation (4,)."""
+        """Action (int32) for one sensed policy input (4,) or (4 + 5H,): the observation
+        corrected, the past steps of ``--obs-history`` as they are."""
         shared, known = pp
-        seen = known.predict @ (obs - known.bias)  # (4,)
-        return self.inner(shared.replace(gain=known.gain), seen)
+        seen = known.predict @ (obs[:4] - known.bias)  # (4,)
+        return self.inner(shared.replace(gain=known.gain), jnp.concatenate([seen, obs[4:]]))
 
 
 def uninformed(gain: jax.Array, n: int) -> Informed:

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 from mjxpend.choices import check_robot
 
+MAX_OBS_HISTORY = 16  # --obs-history: past steps the policy may read
 FACTOR_FIELDS: tuple[str, ...] = (
     "pole_mass",
     "pole_length",
@@ -114,6 +115,15 @@ class EnvConfig:
         metadata={"help": "--randomize: actuation delay drawn from 0..N control steps"},
     )
 
+    obs_history: int = dataclasses.field(
+        default=0,
+        metadata={
+            "help": "past steps the policy reads beside the observation: each the "
+            "observation it saw then and the action it took (--algo ppo; docs/neural.md, "
+            "'Observation history'; 0 = the observation alone)"
+        },
+    )
+
     def __post_init__(self) -> None:
         check_robot(self.robot)
 
@@ -153,6 +163,10 @@ def check_env(env: EnvConfig) -> list[tuple[bool, str]]:
             env.init_angle_deg >= 0 and env.init_rate_deg >= 0,
             f"start ranges must be >= 0, got --init-angle-deg {env.init_angle_deg:g} and "
             f"--init-rate-deg {env.init_rate_deg:g}",
+        ),
+        (
+            0 <= env.obs_history <= MAX_OBS_HISTORY,
+            f"--obs-history must be in 0..{MAX_OBS_HISTORY}, got {env.obs_history}",
         ),
         # Such a start can terminate before the policy acts.
         (

@@ -52,6 +52,8 @@ SELECT_REMEDY = (
     f"--select-seconds {_DEFAULT.select_seconds:g} "
     f"--select-start-steps {_DEFAULT.select_start_steps}"
 )
+# EnvConfig fields only a network reads: the table's command line leaves them out.
+TABLE_SKIP = frozenset({"obs_history"})
 EXIT_INTERRUPTED = 130
 EXIT_IOERR = 74
 ALGO_HELP = (
@@ -78,6 +80,19 @@ def print_sweep(config: RunConfig) -> None:
     out = Path(config.ckpt_dir)
     print((out / "sweep.md").read_text(), end="")
     print(f"wrote {out / 'sweep.json'}, sweep.md, sweep.png")
+
+
+def balance_remedy(config: RunConfig) -> str:
+    """What to try when a run's policy holds the minute from too few starts."""
+    if is_network(config):
+        return "try another --seed (docs/neural.md, 'The balance bar')"
+    remedy = "try another --seed"
+    if not config.select_every:
+        remedy += f", or select on a minute as the default does ({SELECT_REMEDY})"
+    return (
+        f"{remedy} (docs/learning.md, Balance: a larger --total-steps or --tables did not "
+        "lift the worst seeds)"
+    )
 
 
 def print_summary(config: RunConfig, summary: dict[str, Any]) -> None:
@@ -110,13 +125,7 @@ def print_summary(config: RunConfig, summary: dict[str, Any]) -> None:
             f"{summary['balance_median_s']:.1f} s)"
         )
         if summary["balance_success_rate"] < BALANCE_TARGET:
-            remedy = "try another --seed"
-            if not config.select_every:
-                remedy += f", or select on a minute as the default does ({SELECT_REMEDY})"
-            print(
-                f"balance below {BALANCE_TARGET:.2f}: {remedy} (docs/learning.md, Balance: "
-                "a larger --total-steps or --tables did not lift the worst seeds)"
-            )
+            print(f"balance below {BALANCE_TARGET:.2f}: {balance_remedy(config)}")
     print(f"wrote {config.ckpt_dir}")
 
 
@@ -146,7 +155,9 @@ def make_parser(algo: str = "qlearning") -> Parser:
         )
         add_algo(parser)
         return parser
-    parser = build_parser("train.py", "Tabular Q-learning on a quadruped balancing a pole.")
+    parser = build_parser(
+        "train.py", "Tabular Q-learning on a quadruped balancing a pole.", skip=TABLE_SKIP
+    )
     add_algo(parser)
     parser.add_argument(
         "--sweep",

@@ -231,3 +231,25 @@ def test_unknown_fields_do_not_leak(robot: str) -> None:
     g = read_geometry(load_model(robot))
     assert float(p.controller.upper_len) == pytest.approx(g.upper_len)
     assert float(p.controller.max_joint_speed) == pytest.approx(g.max_joint_speed)
+
+
+def test_obs_history_holds_the_episodes_past_steps(params1, step_jit, reset_jit) -> None:
+    """--obs-history 2: the policy reads the observation, then its last two (observation
+    seen, action as -1 / +1), oldest first, zeros before the start; an auto-reset starts
+    the fresh episode's empty and keeps the ended episode's in ``policy_final_obs``."""
+    params = params1.replace(history=2)
+    s0 = reset_jit(jax.random.key(3), params)
+    np.testing.assert_array_equal(envlib.policy_obs(s0), np.r_[s0.obs, np.zeros(10)])
+    s1 = step_jit(s0, jnp.int32(1), params)
+    s2 = step_jit(s1, jnp.int32(0), params)
+    want = np.stack([np.r_[s0.obs, 1.0], np.r_[s1.obs, -1.0]])  # (2, 5)
+    np.testing.assert_array_equal(s2.past, want)
+    np.testing.assert_array_equal(envlib.policy_obs(s2), np.r_[s2.obs, want.ravel()])
+    tilt = float(params.angle_limit) + 0.01  # the next step terminates
+    fall = s2.replace(data=s2.data.replace(qpos=s2.data.qpos.at[params.pole_qpos].set(tilt)))
+    s3 = step_jit(fall, jnp.int32(1), params)
+    assert bool(s3.terminated) and int(s3.t) == 0
+    np.testing.assert_array_equal(s3.past, np.zeros((2, 5)))  # the fresh episode's
+    ended = np.stack([want[1], np.r_[fall.obs, 1.0]])
+    np.testing.assert_array_equal(envlib.policy_final_obs(s3), np.r_[s3.final_obs, ended.ravel()])
+    assert reset_jit(jax.random.key(3), params1).past is None  # no history: nothing carried

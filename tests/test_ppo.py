@@ -21,7 +21,7 @@ import pytest
 from helpers import EVAL_SHAPE, MJX_TIMEOUT_S, SMALL, tiny_flags
 
 from mjxpend import checkpoint, evalcli, export, network, ppo, traincli
-from mjxpend.config import ConfigError, TrainConfig
+from mjxpend.config import ConfigError, TrainConfig, validate
 from mjxpend.env import EnvConfig
 from mjxpend.policy import mixed_policy, policy_apply, policy_params, run_policy
 from mjxpend.ppoconfig import PPOConfig, algo_of, ppo_preset, validate_ppo
@@ -147,6 +147,65 @@ def test_mlp_apply_is_greedy_scaled_and_hashable() -> None:
     assert float(jnp.abs(raw[1] - raw[0])) < 0.1
 
 
+def test_obs_history_widens_the_networks_input_only() -> None:
+    """--obs-history 3: the actor and critic read 4 + 5 * 3 inputs scaled per past step; a
+    table, the LQR and the study's correction read the observation alone; a table's config,
+    eval's native backend and export, and the gym interfaces refuse it in one line."""
+    from mjxpend.envs.gymnax_env import env_config
+    from mjxpend.evalrun import read_choices
+    from mjxpend.lqr import lqr_action
+    from mjxpend.policy import PolicyParams
+    from mjxpend.qlearning import greedy_policy
+    from mjxpend.study import Informed, StudyPolicy
+
+    config = PPOConfig(env=EnvConfig(obs_history=3))
+    scale = (0.042, 0.12, 0.02, 0.267)
+    assert config.actor_inputs == config.critic_inputs == 19
+    assert config.input_scale == scale + (*scale, 1.0) * 3
+    apply = policy_apply(config)
+    assert apply.history == 3 and policy_apply(PPOConfig()).history == 0
+    actor = network.init_actor(config.hidden, jax.random.key(0), config.actor_inputs)
+    obs = jax.random.normal(jax.random.key(1), (19,)) * 0.01  # (F,)
+    assert apply.logits(actor, obs).shape == (2,)
+    assert network.critic_input(config, obs).shape == (19,)
+    table = TrainConfig(bins=(2, 2, 2, 2), tables=1)
+    q = jax.random.normal(jax.random.key(2), (table.table_rows, 2))
+    ranges = jnp.asarray(table.obs_range)
+    read = greedy_policy(q, table.bins, ranges)
+    gain = jnp.asarray([1.0, -2.0, 30.0, 4.0])
+    for k in range(8):
+        o = jax.random.normal(jax.random.key(10 + k), (19,)) * 0.02
+        assert int(read(o)) == int(read(o[:4]))
+        assert int(lqr_action(o, gain)) == int(lqr_action(o[:4], gain))
+    got: list[jax.Array] = []
+    corrected = StudyPolicy(lambda pp, o: got.append(o) or jnp.int32(0))
+    known = Informed(gain=gain, predict=2.0 * jnp.eye(4), bias=jnp.full(4, 0.01))
+    shared = PolicyParams(q=q, gain=gain, use_lqr=jnp.array(False))
+    corrected((shared, known), obs)
+    np.testing.assert_allclose(got[0], jnp.concatenate([2.0 * (obs[:4] - 0.01), obs[4:]]))
+    with pytest.raises(ConfigError, match="--obs-history 1 is for --algo ppo"):
+        validate(TrainConfig(env=EnvConfig(obs_history=1)))
+    with pytest.raises(ConfigError, match=r"--obs-history must be in 0\.\.16"):
+        validate_ppo(PPOConfig(env=EnvConfig(obs_history=17)))
+    for flags in ({"backend": "native", "export": None}, {"backend": "mjx", "export": "p.npz"}):
+        ns = SimpleNamespace(fill_visits=None, mirror=None, dir="DIR", **flags)
+        with pytest.raises(ConfigError, match="reads --obs-history 3"):
+            read_choices(config, {}, ns)
+    ns = SimpleNamespace(fill_visits=None, mirror=None, dir="DIR", backend="mjx", export=None)
+    assert read_choices(config, {}, ns) is config
+    with pytest.raises(ConfigError, match="gym interfaces observe"):
+        env_config("model2", None, {"obs_history": 2})
+
+
+def test_balance_remedy_names_each_learners_levers() -> None:
+    """A network run below the balance bar is pointed at its own docs, not the table's
+    selection or --tables."""
+    network_hint = traincli.balance_remedy(PPOConfig(select_every=0))
+    assert "neural.md" in network_hint and "--select" not in network_hint
+    table_hint = traincli.balance_remedy(TrainConfig(select_every=0))
+    assert traincli.SELECT_REMEDY in table_hint and "--tables" in table_hint
+
+
 def test_minibatches_cover_every_step_once() -> None:
     """The minibatches of one pass take each env's steps exactly once, size per env each."""
     steps, envs, m = 10, 3, 5
@@ -169,6 +228,10 @@ def test_annealed_step_size_falls_linearly_to_zero_over_the_run(tmp_path: Path) 
     updates = 4 * 2 * 5  # the run's chunks x epochs x minibatches
     assert (config.num_chunks, config.update_epochs, config.num_minibatches) == (4, 2, 5)
     assert PPOConfig().anneal_lr and not ppo_preset("randomized").anneal_lr
+    randomized = ppo_preset("randomized").env  # the study's network: wider sensing, history
+    assert randomized.randomize and randomized.obs_history == 4 and randomized.rand_max_delay == 3
+    assert randomized.rand_noise == tuple(4 * n for n in EnvConfig().rand_noise)
+    assert PPOConfig().env.obs_history == 0
 
     def steps(cfg: PPOConfig) -> np.ndarray:
         opt = ppo.optimizer(cfg)
@@ -237,8 +300,12 @@ def test_help_lists_each_learners_flags(capsys) -> None:
     """``--help`` (the table's) keeps at most 50 flags with ``--algo``; ``--algo ppo --help``
     lists the network's."""
     for argv, present, absent in (
-        (["--help"], ("--algo", "--bins", "--sweep"), ("--gae-lambda",)),
-        (["--algo", "ppo", "--help"], ("--algo", "--gae-lambda", "--hidden"), ("--bins",)),
+        (["--help"], ("--algo", "--bins", "--sweep"), ("--gae-lambda", "--obs-history")),
+        (
+            ["--algo", "ppo", "--help"],
+            ("--algo", "--gae-lambda", "--hidden", "--obs-history"),
+            ("--bins",),
+        ),
     ):
         with pytest.raises(SystemExit) as exc:
             traincli.main(argv)

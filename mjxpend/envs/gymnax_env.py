@@ -38,7 +38,7 @@ from gymnax.wrappers import LegacyStepAPIWrapper
 
 from mjxpend import env as envlib
 from mjxpend.choices import ROBOTS
-from mjxpend.config import validate_env
+from mjxpend.config import ConfigError, validate_env
 from mjxpend.task import EnvConfig
 
 # gymnax.make ids, registered by ``import mjxpend.envs``.
@@ -77,7 +77,13 @@ def env_config(robot: str | None, config: EnvConfig | None, options: dict[str, A
         raise TypeError(f"unknown option(s) {', '.join(unknown)}; options are EnvConfig fields")
     if robot is not None:
         options = {**options, "robot": robot}
-    return validate_env(dataclasses.replace(base, **options))
+    config = validate_env(dataclasses.replace(base, **options))
+    if config.obs_history:
+        raise ConfigError(
+            f"obs_history {config.obs_history}: the gym interfaces observe (x, v, c, w) "
+            "alone; stack past steps with a wrapper"
+        )
+    return config
 
 
 def physics_params(params: GymnaxParams) -> envlib.EnvParams:
