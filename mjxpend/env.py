@@ -44,9 +44,7 @@ from mjxpend import controller, randomize
 from mjxpend.controller import ControllerParams
 from mjxpend.randomize import Randomized, Ranges
 from mjxpend.robot import RobotGeometry, load_model, read_geometry
-from mjxpend.task import EnvConfig
-
-OBS_DIM = 4  # (x, v, c, w)
+from mjxpend.task import PAST_STEP_DIM, EnvConfig
 
 
 @struct.dataclass
@@ -265,7 +263,7 @@ def reset(key: jax.Array, params: EnvParams) -> State:
         k_next, k_rand = jax.random.split(k_next)
         rand = randomize.start(k_rand, params.randomize, obs)
     false = jnp.array(False)
-    past = jnp.zeros((params.history, OBS_DIM + 1), jnp.float32) if params.history else None
+    past = jnp.zeros((params.history, PAST_STEP_DIM), jnp.float32) if params.history else None
     return State(
         data=data,
         obs=obs,

@@ -70,4 +70,4 @@ def lqr_gain(
 def lqr_action(obs: jax.Array, gain: jax.Array) -> jax.Array:
     """Action (int32) of the LQR-sign policy for one observation (4,); the rest of a
     policy input with ``--obs-history`` (4 + 5H,) it does not read."""
-    return (-(gain @ obs[:4]) > 0).astype(jnp.int32)
+    return (-(gain @ obs[: gain.shape[-1]]) > 0).astype(jnp.int32)

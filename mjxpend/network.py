@@ -20,10 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxpend.ppoconfig import PPOConfig
-from mjxpend.task import EnvConfig
+from mjxpend.task import OBS_DIM, PAST_STEP_DIM, EnvConfig
 
 ACTIONS = 2  # 0: body backward, 1: forward (env.py)
-OBS_DIM = 4  # (x, v, c, w)
 
 
 class MLP(nn.Module):
@@ -71,7 +70,7 @@ class NetworkApply:
     @property
     def history(self) -> int:
         """Past steps the network reads beside the observation."""
-        return (len(self.obs_scale) - OBS_DIM) // (OBS_DIM + 1)
+        return (len(self.obs_scale) - OBS_DIM) // PAST_STEP_DIM
 
     def logits(self, params: Any, obs: jax.Array) -> jax.Array:
         """Action logits (..., 2) of the policy's inputs (..., F)."""

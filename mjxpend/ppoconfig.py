@@ -23,7 +23,7 @@ from mjxpend.config import (
     validate,
     validate_env,
 )
-from mjxpend.task import EnvConfig
+from mjxpend.task import OBS_DIM, PAST_STEP_DIM, EnvConfig
 
 # Which learner wrote a stored config (its JSON's "algo"); a config without one is a table's.
 ALGOS: tuple[str, ...] = ("qlearning", "ppo")
@@ -136,7 +136,7 @@ class PPOConfig:
     @property
     def actor_inputs(self) -> int:
         """Features the actor reads: the observation (4), and 5 per ``--obs-history`` step."""
-        return 4 + 5 * self.env.obs_history
+        return OBS_DIM + PAST_STEP_DIM * self.env.obs_history
 
     @property
     def input_scale(self) -> tuple[float, ...]:

@@ -77,8 +77,9 @@ class StudyPolicy:
         """Action (int32) for one sensed policy input (4,) or (4 + 5H,): the observation
         corrected, the past steps of ``--obs-history`` as they are."""
         shared, known = pp
-        seen = known.predict @ (obs[:4] - known.bias)  # (4,)
-        return self.inner(shared.replace(gain=known.gain), jnp.concatenate([seen, obs[4:]]))
+        n = known.bias.shape[-1]  # the observation's 4 come first
+        seen = known.predict @ (obs[:n] - known.bias)  # (4,)
+        return self.inner(shared.replace(gain=known.gain), jnp.concatenate([seen, obs[n:]]))
 
 
 def uninformed(gain: jax.Array, n: int) -> Informed:

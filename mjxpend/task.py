@@ -14,6 +14,8 @@ from collections.abc import Sequence
 
 from mjxpend.choices import check_robot
 
+OBS_DIM = 4  # the observation (x, v, c, w)
+PAST_STEP_DIM = OBS_DIM + 1  # one past step of --obs-history: the observation seen, the action
 MAX_OBS_HISTORY = 16  # --obs-history: past steps the policy may read
 FACTOR_FIELDS: tuple[str, ...] = (
     "pole_mass",
