@@ -138,13 +138,6 @@ def read_choices(config: RunConfig, flat: dict[str, np.ndarray], ns: Any) -> Run
         given = [flag for flag, value in read.items() if value is not None]
         if given:
             raise ConfigError(f"{given[0]} reads a Q-table; {ns.dir} holds a network (--algo ppo)")
-        outside = {"--backend native": ns.backend == "native", "--export": ns.export is not None}
-        if config.env.obs_history and any(outside.values()):
-            flag = next(f for f, on in outside.items() if on)
-            raise ConfigError(
-                f"{flag} plays a policy on the observation alone; {ns.dir} holds a network "
-                f"that reads --obs-history {config.env.obs_history} (MJX only for now)"
-            )
         return config
     arrays = RunArrays.of(flat)
     if ns.fill_visits is not None:

@@ -14,6 +14,10 @@ gain (4,); ``network`` the actor's layers (``layer_i.kernel`` (in, out) and
 ``layer_i.bias`` (out,) float32) with its widths and input scales in the header, played
 in numpy by the same tanh forward pass. ``write``, ``read``, ``eval.py`` and the native
 backend need nothing else of a kind.
+
+A network trained with ``--obs-history H`` reads 4 + 5H inputs: the observation, then
+its last H steps (``header["obs_history"]``; absent in files written before, read as 0).
+Numpy keeps those steps with ``PastSteps``, as ``env.push_past`` keeps them on MJX.
 """
 
 from __future__ import annotations
@@ -36,11 +40,12 @@ from mjxpend.config import ConfigError, TrainConfig
 from mjxpend.network import ACTIONS, OBS_DIM, NetworkApply
 from mjxpend.policy import LqrApply, Policy, TableApply, lqr_policy
 from mjxpend.robot import load_model
-from mjxpend.task import EnvConfig
+from mjxpend.task import MAX_OBS_HISTORY, PAST_STEP_DIM, EnvConfig
 
 FORMAT = "mjxpend-policy"
 VERSION = 1
-NumpyPolicy = Callable[[np.ndarray], np.ndarray]  # observations (..., 4) -> actions (...)
+# Policy inputs (..., 4 + 5H) -> actions (...); H = 0 but for a history network.
+NumpyPolicy = Callable[[np.ndarray], np.ndarray]
 Arrays = dict[str, np.ndarray]
 
 
@@ -144,17 +149,25 @@ def _pack_network(policy: Policy) -> Arrays:
     return out
 
 
+def history_of(header: dict[str, Any]) -> int:
+    """Past steps the file's policy reads beside the observation (0: none, or no such key)."""
+    return header.get("obs_history", 0)
+
+
 def _check_network(arrays: Arrays, header: dict[str, Any]) -> str | None:
-    hidden, r = header.get("hidden"), header.get("obs_range")
+    hidden, r, past = header.get("hidden"), header.get("obs_range"), history_of(header)
     if not (
         isinstance(hidden, list) and hidden and all(isinstance(h, int) and h > 0 for h in hidden)
     ):
         return f"hidden must be positive integers, got {hidden!r}"
-    if not (isinstance(r, list) and len(r) == OBS_DIM):
-        return f"obs_range must be {OBS_DIM} numbers, got {r!r}"
+    if not (isinstance(past, int) and 0 <= past <= MAX_OBS_HISTORY):
+        return f"obs_history must be an integer in 0..{MAX_OBS_HISTORY}, got {past!r}"
+    inputs = OBS_DIM + PAST_STEP_DIM * past
+    if not (isinstance(r, list) and len(r) == inputs):
+        return f"obs_range must be {inputs} numbers for obs_history {past}, got {r!r}"
     if not all(isinstance(v, int | float) and math.isfinite(v) and v > 0 for v in r):
-        return f"obs_range must be {OBS_DIM} positive numbers, got {r!r}"
-    widths = [OBS_DIM, *hidden, ACTIONS]
+        return f"obs_range must be {inputs} positive numbers, got {r!r}"
+    widths = [inputs, *hidden, ACTIONS]
     for i, (n_in, n_out) in enumerate(itertools.pairwise(widths)):
         for name, shape in ((f"layer_{i}.kernel", (n_in, n_out)), (f"layer_{i}.bias", (n_out,))):
             a = arrays.get(name)
@@ -166,13 +179,13 @@ def _check_network(arrays: Arrays, header: dict[str, Any]) -> str | None:
 
 def network_act(arrays: Arrays, hidden: list[int], obs_range: list[float]) -> NumpyPolicy:
     """Numpy greedy policy of an exported actor: ``NetworkApply``'s forward pass."""
-    scale = np.asarray(obs_range, np.float32)  # (4,)
+    scale = np.asarray(obs_range, np.float32)  # (F,) F = 4 + 5H
     layers = [
         (arrays[f"layer_{i}.kernel"], arrays[f"layer_{i}.bias"]) for i in range(len(hidden) + 1)
     ]
 
     def act(obs: np.ndarray) -> np.ndarray:
-        x = np.asarray(obs, np.float32) / scale  # (..., 4)
+        x = np.asarray(obs, np.float32) / scale  # (..., F)
         for kernel, bias in layers[:-1]:
             x = np.tanh(x @ kernel + bias)  # (..., width)
         logits = x @ layers[-1][0] + layers[-1][1]  # (..., 2)
@@ -228,6 +241,35 @@ def kind_of(policy: Policy) -> Kind:
     raise ExportError(f"no export format for a {name} policy yet (mjxpend.export.KINDS)")
 
 
+class PastSteps:
+    """The last H steps of ``E`` episodes in numpy, as ``env.push_past`` keeps them on MJX.
+
+    Each step is the observation the policy read and its action as -1 (backward) or +1
+    (forward), oldest first, zeros before an episode's start. ``inputs`` is what a
+    history network reads; with H = 0 it is the observation itself.
+    """
+
+    def __init__(self, episodes: int, history: int) -> None:
+        self.steps = np.zeros((episodes, history, PAST_STEP_DIM), np.float32)  # (E, H, 5)
+
+    def inputs(self, obs: np.ndarray) -> np.ndarray:
+        """The policy's inputs (E, 4 + 5H): ``obs`` (E, 4), then the past steps flattened."""
+        flat = self.steps.reshape(len(self.steps), -1)  # (E, 5H)
+        return np.concatenate([np.asarray(obs, np.float32), flat], axis=1)
+
+    def push(self, obs: np.ndarray, action: np.ndarray) -> None:
+        """Record that the policy read ``obs`` (E, 4) and chose ``action`` (E,) of 0 / 1."""
+        if self.steps.shape[1] == 0:
+            return
+        move = 2.0 * np.asarray(action, np.float32) - 1.0  # (E,) -1 backward, +1 forward
+        now = np.concatenate([np.asarray(obs, np.float32), move[:, None]], axis=1)  # (E, 5)
+        self.steps = np.concatenate([self.steps[:, 1:], now[:, None]], axis=1)
+
+    def reset(self, rows: np.ndarray) -> None:
+        """Empty the past of episodes ``rows`` (fresh starts)."""
+        self.steps[rows] = 0.0
+
+
 @dataclasses.dataclass(frozen=True)
 class Exported:
     """A policy as plain data: the header (JSON-able) and the kind's arrays."""
@@ -240,8 +282,13 @@ class Exported:
         """The policy's kind."""
         return KINDS[self.header["kind"]]
 
+    @property
+    def history(self) -> int:
+        """Past steps the policy reads beside the observation (``PastSteps``)."""
+        return history_of(self.header)
+
     def act(self) -> NumpyPolicy:
-        """The numpy policy: observations (..., 4) -> actions (...) (0 back, 1 forward)."""
+        """The numpy policy: inputs (..., 4 + 5H) -> actions (...) (0 back, 1 forward)."""
         return self.kind.act(self.arrays, self.header)
 
     def policy(self) -> Policy:
@@ -273,7 +320,10 @@ def header_of(policy: Policy, config: TrainConfig, control_dt: float) -> dict[st
         header["mirror"], header["fill_visits"] = config.mirror, config.fill_visits
     if isinstance(policy.apply, NetworkApply):
         header["hidden"] = [int(h) for h in policy.apply.hidden]
-        header["obs_range"] = [float(v) for v in policy.apply.obs_scale]
+        header["obs_range"] = [float(v) for v in policy.apply.obs_scale]  # (4 + 5H,)
+        header["obs_history"] = policy.apply.history
+        if policy.apply.history:
+            header["past_step"] = [*header["observation"], "action (-1 backward, +1 forward)"]
     return header
 
 
@@ -374,7 +424,12 @@ def played_task(
     """
     h = exported.header
     if run_dir is None:
-        env = dataclasses.replace(config.env, substeps=h["substeps"], delta_mm=h["delta_m"] * 1e3)
+        env = dataclasses.replace(
+            config.env,
+            substeps=h["substeps"],
+            delta_mm=h["delta_m"] * 1e3,
+            obs_history=exported.history,  # the env keeps the past steps the network reads
+        )
         layout = (
             {"bins": tuple(h["bins"]), "obs_range": tuple(h["obs_range"])} if "bins" in h else {}
         )

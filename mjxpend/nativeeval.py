@@ -74,14 +74,17 @@ def play(
     steps: int,
     trajectory: bool = False,
     keep_poses: bool = False,
+    history: int = 0,
 ) -> tuple[Rollout, np.ndarray | None]:
     """(rollout, episode 0's poses) of ``act`` from the envs' current starts.
 
     ``evaluate.episode`` step for step: an episode's statistics and recorded
-    observations stop at its end (the trajectory repeats its last observation).
+    observations stop at its end (the trajectory repeats its last observation). A
+    policy that reads its last ``history`` steps gets them as on MJX (``PastSteps``).
     """
     e = envs.num_envs
     obs = envs.obs.copy()  # (E, 4) the starts' observations
+    past = export.PastSteps(e, history)
     alive = np.ones(e, bool)
     length = np.zeros(e, np.int32)
     terminated, fault = np.zeros(e, bool), np.zeros(e, bool)
@@ -95,7 +98,9 @@ def play(
             if traj is not None:
                 traj[:, t + 1 :] = obs[:, None]
             break
-        tr = envs.advance(np.asarray(act(obs)))
+        action = np.asarray(act(past.inputs(obs)))  # (E,)
+        past.push(obs, action)
+        tr = envs.advance(action)
         new = tr.final_obs  # (E, 4)
         max_c = np.maximum(max_c, np.where(alive, np.abs(new[:, 2]), 0.0))
         sum_c += np.where(alive, np.abs(new[:, 2]), 0.0)
@@ -138,7 +143,8 @@ def evaluate_native(
     """
     env, steps = config.env, config.env.max_steps
     stage = stage or (lambda message: None)
-    act = export.pack(policy, config, float(params.control_dt)).act()  # numpy, as exported
+    exported = export.pack(policy, config, float(params.control_dt))
+    act = exported.act()  # numpy, as exported
     stage(f"computing the {episodes} MJX starts (reset only)")
     qpos, qvel = mjx_starts(params, key, episodes)
     envs = make_envs(env, solver, episodes, steps)
@@ -146,7 +152,7 @@ def evaluate_native(
     threads = len(envs.physics.datas)
     stage(f"running {episodes} episodes natively ({solver} solver, {threads} threads)")
     t0 = time.perf_counter()
-    res, poses = play(act, envs, steps, trajectory=True, keep_poses=keep_poses)
+    res, poses = play(act, envs, steps, True, keep_poses, exported.history)
     wall = time.perf_counter() - t0
     stepped = int(np.sum(res.length))  # control steps of live episodes
     settings = {

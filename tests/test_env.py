@@ -14,6 +14,7 @@ from helpers import MJX_TIMEOUT_S, SMALL
 from mjxpend import controller
 from mjxpend import env as envlib
 from mjxpend.env import mjx
+from mjxpend.export import PastSteps
 from mjxpend.robot import load_model, read_geometry
 
 pytestmark = pytest.mark.timeout(MJX_TIMEOUT_S)
@@ -253,3 +254,12 @@ def test_obs_history_holds_the_episodes_past_steps(params1, step_jit, reset_jit)
     ended = np.stack([want[1], np.r_[fall.obs, 1.0]])
     np.testing.assert_array_equal(envlib.policy_final_obs(s3), np.r_[s3.final_obs, ended.ravel()])
     assert reset_jit(jax.random.key(3), params1).past is None  # no history: nothing carried
+    # Numpy's PastSteps (the exported policy's, played natively) keeps the same steps.
+    numpy_past = PastSteps(1, 2)
+    for state, action in ((s0, 1), (s1, 0)):
+        read = numpy_past.inputs(state.obs[None])[0]  # (4 + 10,)
+        np.testing.assert_array_equal(read, envlib.policy_obs(state))
+        numpy_past.push(np.asarray(state.obs)[None], np.array([action]))
+    np.testing.assert_array_equal(numpy_past.inputs(s2.obs[None])[0], envlib.policy_obs(s2))
+    numpy_past.reset(np.array([0]))
+    np.testing.assert_array_equal(numpy_past.steps, np.zeros((1, 2, 5)))

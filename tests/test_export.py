@@ -16,10 +16,14 @@ import pytest
 from helpers import MJX_TIMEOUT_S, ROOT
 
 from mjxpend import checkpoint, evalcli, export
+from mjxpend.config import TrainConfig
+from mjxpend.export import control_period
 from mjxpend.lqr import lqr_action, lqr_gain
-from mjxpend.policy import RunArrays, TableApply, run_policy
+from mjxpend.network import NetworkApply
+from mjxpend.policy import Policy, RunArrays, TableApply, run_policy
 from mjxpend.qlearning import cell_centres
 from mjxpend.robot import load_model, read_geometry
+from mjxpend.task import OBS_DIM, PAST_STEP_DIM, EnvConfig
 
 pytestmark = pytest.mark.timeout(MJX_TIMEOUT_S)
 SNIPPET_FILE = "policy.npz"  # the file name the README's snippet loads
@@ -211,3 +215,59 @@ def test_policy_and_export_flag_conflicts(args: list[str], expect: str, capsys) 
     assert eval_main(["--robot", "model1", *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "error:" in err[0] and expect in err[0]
+
+
+def delayed_lqr_network(history: int, robot: str) -> Policy:
+    """A history network that plays the LQR on the newest past step's observation.
+
+    One tanh unit reads only that step (the observation one control step old), so the
+    policy holds the pole exactly when its past steps arrive as on MJX; with an empty
+    past the unit reads 0 and the tie always moves backward.
+    """
+    geom = read_geometry(load_model(robot))
+    config = TrainConfig(env=EnvConfig(robot=robot))
+    gain = np.asarray(lqr_gain(geom.pole_length, control_period(config.env)), np.float32)
+    scale = np.asarray(config.obs_range, np.float32)  # (4,) the network's input scales
+    inputs = OBS_DIM + PAST_STEP_DIM * history
+    kernel = np.zeros((inputs, 1), np.float32)  # (F, 1)
+    newest = OBS_DIM + PAST_STEP_DIM * (history - 1)  # the newest past step's observation
+    kernel[newest : newest + OBS_DIM, 0] = -gain * scale  # unscaled: -gain @ obs
+    dense = {
+        "Dense_0": {"kernel": kernel, "bias": np.zeros(1, np.float32)},
+        "Dense_1": {"kernel": np.array([[0.0, 1.0]], np.float32), "bias": np.zeros(2, np.float32)},
+    }
+    obs_scale = tuple(float(v) for v in scale) + (*map(float, scale), 1.0) * history
+    return Policy(NetworkApply((1,), obs_scale), {"params": dense}, "delayed LQR")
+
+
+def test_history_network_exports_and_plays_natively_as_on_mjx(tmp_path: Path) -> None:
+    """A network reading ``--obs-history 2`` exports its width and past, numpy reads its
+    inputs as JAX, and the file plays on MJX and natively with the past steps delivered."""
+    robot = "model1"
+    policy = delayed_lqr_network(2, robot)
+    config = TrainConfig(env=EnvConfig(robot=robot))
+    path = tmp_path / "history.npz"
+    export.write(export.pack(policy, config, control_period(config.env)), path)
+    exported = export.read(path)
+    assert exported.history == 2 and len(exported.header["obs_range"]) == 14
+    assert exported.header["past_step"][-1].startswith("action")
+    inputs = np.random.default_rng(1).normal(0, 0.02, (512, 14)).astype(np.float32)
+    ours = np.asarray(jax.vmap(policy.apply, in_axes=(None, 0))(policy.params, inputs))
+    np.testing.assert_array_equal(exported.act()(inputs), ours)
+    assert not exported.act()(np.zeros((3, 14), np.float32)).any()  # no past: backward
+    rates = {}
+    for backend in ("mjx", "native"):
+        out = tmp_path / f"{backend}.json"
+        argv = ["--policy", str(path), "--episodes", "4", "--seconds", "2", "--no-plots"]
+        argv += ["--json", str(out), "--backend", backend]
+        assert eval_main(argv + (["--solver", "mjx"] if backend == "native" else [])) == 0
+        result = json.loads(out.read_text())
+        assert result["env"]["obs_history"] == 2
+        rates[backend] = result["success_rate"]
+    assert rates == {"mjx": 1.0, "native": 1.0}, rates
+    # The file's widths must agree with its past: a kernel for another history is refused.
+    header = dict(exported.header, obs_history=3)
+    bad = tmp_path / "bad.npz"
+    export.write(export.Exported(header, exported.arrays), bad)
+    with pytest.raises(export.ExportError, match="obs_range must be 19 numbers"):
+        export.read(bad)

@@ -149,8 +149,8 @@ def test_mlp_apply_is_greedy_scaled_and_hashable() -> None:
 
 def test_obs_history_widens_the_networks_input_only() -> None:
     """--obs-history 3: the actor and critic read 4 + 5 * 3 inputs scaled per past step; a
-    table, the LQR and the study's correction read the observation alone; a table's config,
-    eval's native backend and export, and the gym interfaces refuse it in one line."""
+    table, the LQR and the study's correction read the observation alone; a table's config
+    and the gym interfaces refuse it in one line."""
     from mjxpend.envs.gymnax_env import env_config
     from mjxpend.evalrun import read_choices
     from mjxpend.lqr import lqr_action
@@ -189,10 +189,7 @@ def test_obs_history_widens_the_networks_input_only() -> None:
         validate_ppo(PPOConfig(env=EnvConfig(obs_history=17)))
     for flags in ({"backend": "native", "export": None}, {"backend": "mjx", "export": "p.npz"}):
         ns = SimpleNamespace(fill_visits=None, mirror=None, dir="DIR", **flags)
-        with pytest.raises(ConfigError, match="reads --obs-history 3"):
-            read_choices(config, {}, ns)
-    ns = SimpleNamespace(fill_visits=None, mirror=None, dir="DIR", backend="mjx", export=None)
-    assert read_choices(config, {}, ns) is config
+        assert read_choices(config, {}, ns) is config  # native and export play it too
     with pytest.raises(ConfigError, match="gym interfaces observe"):
         env_config("model2", None, {"obs_history": 2})
 
