@@ -14,6 +14,10 @@
 python benchmarks/ppo_sps.py --json benchmarks/results/ppo_sps.json \\
     --md benchmarks/results/ppo_sps.md
 python benchmarks/ppo_sps.py --wall --robot model2 --json /tmp/wall.json
+python benchmarks/ppo_sps.py --preset randomized --json benchmarks/results/ppo_sps_randomized.json
+
+``--preset randomized`` times each learner's ``--preset randomized`` chunk instead: the
+table's under ``--randomize``, the network's with sensor noise, delay and ``--obs-history``.
 """
 
 from __future__ import annotations
@@ -34,9 +38,8 @@ from typing import Any
 import common  # also applies the project's XLA flags before JAX starts
 
 from mjxpend import cores
-from mjxpend.config import TrainConfig
-from mjxpend.env import EnvConfig
-from mjxpend.ppoconfig import PPOConfig
+from mjxpend.config import preset_config
+from mjxpend.ppoconfig import PPO_PRESETS, PPOConfig, ppo_preset
 
 SUMMARY_KEYS = (
     "wall_s", "compile_s", "train_s", "select_s", "final_eval_s", "env_steps", "sps",
@@ -44,13 +47,14 @@ SUMMARY_KEYS = (
 )  # fmt: skip
 
 
-def configs(robot: str, n: int, steps: int) -> dict[str, Any]:
-    """The two learners' default configs at ``n`` envs, ``steps`` steps per chunk."""
-    env = EnvConfig(robot=robot)
-    return {
-        "table": TrainConfig(env=env, num_envs=n, chunk_iters=steps),
-        "ppo": PPOConfig(env=env, num_envs=n, chunk_iters=steps),
-    }
+def configs(robot: str, n: int, steps: int, preset: str = "default") -> dict[str, Any]:
+    """The two learners' ``preset`` configs at ``n`` envs, ``steps`` steps per chunk."""
+    shape = {"num_envs": n, "chunk_iters": steps}
+    out = {}
+    for name, base in (("table", preset_config(preset)), ("ppo", ppo_preset(preset))):
+        env = dataclasses.replace(base.env, robot=robot)
+        out[name] = dataclasses.replace(base, env=env, **shape)
+    return out
 
 
 def program(config: Any) -> tuple[Callable[[], None], dict[str, Any]]:
@@ -89,7 +93,7 @@ def variant(base: PPOConfig, text: str) -> tuple[str, PPOConfig]:
 
 def measure_sps(ns: argparse.Namespace) -> dict[str, Any]:
     """Paired steps/s of the two learners' chunks (and PPO on one core with ``--one-core``)."""
-    cfgs = configs(ns.robot, ns.num_envs, ns.chunk_iters)
+    cfgs = configs(ns.robot, ns.num_envs, ns.chunk_iters, ns.preset)
     for text in ns.variant:
         name, cfg = variant(cfgs["ppo"], text)
         cfgs[name] = cfg
@@ -118,6 +122,7 @@ def measure_sps(ns: argparse.Namespace) -> dict[str, Any]:
     others = [n for n in times if n not in ("table", "ppo")]
     return {
         "ratio_variants_vs_table": {n: common.median(ratio(n)) for n in others},
+        "preset": ns.preset,
         "robot": ns.robot,
         "num_envs": ns.num_envs,
         "chunk_iters": ns.chunk_iters,
@@ -186,6 +191,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--one-core", action="store_true", help="also PPO held to one device")
     p.add_argument(
+        "--preset",
+        default="default",
+        choices=PPO_PRESETS,
+        help="time both learners' --preset chunks (steps/s only)",
+    )
+    p.add_argument(
         "--variant",
         action="append",
         default=[],
@@ -197,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path)
     p.add_argument("--md", type=Path)
     ns = p.parse_args(argv)
+    if ns.wall and ns.preset != "default":
+        p.error("--wall times the default commands; --preset is for steps/s")
     result = measure_wall(ns) if ns.wall else measure_sps(ns)
     result["machine"] = common.machine_info()
     if ns.json:

@@ -414,3 +414,28 @@ def test_levers_command_line() -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "--groups" in proc.stdout and "trajectory error" in proc.stdout
+
+
+PPO_SPS_PRESET = """
+import sys
+sys.path.insert(0, "benchmarks")
+import ppo_sps
+cfgs = ppo_sps.configs("model1", 8, 5, "randomized")
+table, net = cfgs["table"].env, cfgs["ppo"].env
+assert table.randomize and net.randomize and net.obs_history == 4, (table, net)
+assert {c.env.robot for c in cfgs.values()} == {"model1"}
+assert {(c.num_envs, c.chunk_iters) for c in cfgs.values()} == {(8, 5)}
+assert ppo_sps.configs("model1", 8, 5)["ppo"].env.obs_history == 0
+print("presets ok")
+"""
+
+
+def test_ppo_sps_times_either_presets_chunks() -> None:
+    """``ppo_sps.py --preset randomized`` times both learners' randomized configs (the
+    network's reads its past), on the asked robot and shape; ``--wall`` refuses it."""
+    script = [sys.executable, "-c", PPO_SPS_PRESET]
+    proc = subprocess.run(script, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "presets ok" in proc.stdout, proc.stderr[-2000:]
+    argv = [sys.executable, str(BENCH / "ppo_sps.py"), "--wall", "--preset", "randomized"]
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--preset is for steps/s" in proc.stderr, proc.stderr
