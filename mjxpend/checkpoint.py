@@ -133,8 +133,30 @@ def _restore_one(mngr: ocp.CheckpointManager, step: int) -> tuple[RunConfig, dic
         restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
         flat = {k: np.asarray(v) for k, v in restored["state"].items()}
     except Exception as err:
+        quiet_orphaned_reads()
         raise CheckpointError(f"checkpoint step {step} is corrupt or truncated ({err})") from None
     return config, flat
+
+
+class _OrphanedReads(logging.Filter):
+    """Drops asyncio's report of a read task whose failure nobody awaited."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        """False for 'Task exception was never retrieved'; every other record passes."""
+        return not record.getMessage().startswith("Task exception was never retrieved")
+
+
+def quiet_orphaned_reads() -> None:
+    """After a failed restore, drop asyncio's reports of the reads it left behind.
+
+    orbax stops at the first array that fails to read; the other arrays' read tasks fail
+    too, and when they are collected (at exit, at random) asyncio logs each one with its
+    traceback, after the one-line error was printed. Installed only once a restore has
+    failed, so no other task's report is hidden in a healthy run.
+    """
+    log = logging.getLogger("asyncio")
+    if not any(isinstance(f, _OrphanedReads) for f in log.filters):
+        log.addFilter(_OrphanedReads())
 
 
 def quiet_closed_loop_errors() -> None:

@@ -234,6 +234,39 @@ def test_bad_input_subprocess(ckpt: Path, tmp_path: Path) -> None:
     assert "Traceback" not in proc.stdout + proc.stderr
 
 
+def test_failed_restore_drops_only_orphaned_read_reports(caplog, monkeypatch) -> None:
+    """After a failed restore, asyncio's report of a read task whose failure nobody
+    awaited (collected at random, after the one-line error) is dropped; its other
+    reports still pass."""
+    import asyncio
+    import gc
+    import logging
+
+    async def failing_read() -> None:
+        raise ValueError("OUT_OF_RANGE: a byte range past the truncated file")
+
+    def orphan_a_failed_task() -> None:
+        loop = asyncio.new_event_loop()
+        task = loop.create_task(failing_read())
+        loop.run_until_complete(asyncio.wait([task]))  # done, its exception never read
+        loop.close()
+        del task
+        gc.collect()
+
+    log = logging.getLogger("asyncio")
+    # A failed restore earlier in this worker installed the filter: start without it.
+    kept = [f for f in log.filters if not isinstance(f, checkpoint._OrphanedReads)]
+    monkeypatch.setattr(log, "filters", kept)
+    caplog.set_level(logging.ERROR, logger="asyncio")
+    orphan_a_failed_task()
+    assert any("never retrieved" in r.getMessage() for r in caplog.records)  # the noise
+    caplog.clear()
+    checkpoint.quiet_orphaned_reads()
+    orphan_a_failed_task()
+    log.error("another asyncio report")
+    assert [r.getMessage() for r in caplog.records] == ["another asyncio report"]
+
+
 @pytest.mark.parametrize(
     ("kind", "expect"),
     [
