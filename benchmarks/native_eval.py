@@ -36,8 +36,8 @@ from mjxpend.choices import ROBOTS, SOLVERS
 from mjxpend.cores import usable_cores
 from mjxpend.env import EnvConfig, make_params
 from mjxpend.evaluate import rollout_jit
-from mjxpend.export import lqr_act
 from mjxpend.lqr import lqr_gain
+from mjxpend.numpypolicy import lqr_act
 from mjxpend.policy import lqr_policy
 from mjxpend.robot import load_model, read_geometry
 

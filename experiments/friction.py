@@ -42,6 +42,7 @@ from mjxpend import env as envlib
 from mjxpend.choices import ROBOTS
 from mjxpend.lqr import lqr_gain
 from mjxpend.native import CONVERGED, NativeConsts, NativeEnvs, native_model
+from mjxpend.numpypolicy import NumpyPolicy
 from mjxpend.policy import Policy, RunArrays, lqr_policy, mixed_policy, policy_params, run_policy
 from mjxpend.robot import LEGS, load_model, read_geometry
 
@@ -96,7 +97,7 @@ def mjx_episodes(
 def native_episodes(
     model: mujoco.MjModel,
     k: NativeConsts,
-    act: export.NumpyPolicy,
+    act: NumpyPolicy,
     starts: tuple[np.ndarray, np.ndarray],
     steps: int,
 ) -> tuple[np.ndarray, np.ndarray]:

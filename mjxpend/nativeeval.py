@@ -25,8 +25,8 @@ from mjxpend import export
 from mjxpend.config import TrainConfig
 from mjxpend.cores import usable_cores
 from mjxpend.evaluate import Rollout
-from mjxpend.export import NumpyPolicy
 from mjxpend.native import NativeConsts, NativeEnvs, native_model, solver_settings
+from mjxpend.numpypolicy import NumpyPolicy, PastSteps
 from mjxpend.policy import Policy
 from mjxpend.robot import load_model
 from mjxpend.task import EnvConfig
@@ -84,7 +84,7 @@ def play(
     """
     e = envs.num_envs
     obs = envs.obs.copy()  # (E, 4) the starts' observations
-    past = export.PastSteps(e, history)
+    past = PastSteps(e, history)
     alive = np.ones(e, bool)
     length = np.zeros(e, np.int32)
     terminated, fault = np.zeros(e, bool), np.zeros(e, bool)

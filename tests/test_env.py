@@ -14,7 +14,7 @@ from helpers import MJX_TIMEOUT_S, SMALL
 from mjxpend import controller
 from mjxpend import env as envlib
 from mjxpend.env import mjx
-from mjxpend.export import PastSteps
+from mjxpend.numpypolicy import PastSteps
 from mjxpend.robot import load_model, read_geometry
 
 pytestmark = pytest.mark.timeout(MJX_TIMEOUT_S)
