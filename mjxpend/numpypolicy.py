@@ -1,4 +1,4 @@
-"""Policies played in numpy, with neither jax nor mjxpend's env: what an export file holds.
+"""Policies played in numpy, as an export file holds them and the native backend plays them.
 
 ``export`` builds these from a file's arrays; ``nativeeval`` plays them in MuJoCo C. A
 policy maps its inputs (..., 4 + 5H) to actions (...) (0 backward, 1 forward); H = 0
